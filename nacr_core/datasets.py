@@ -1,0 +1,447 @@
+"""Scene readers (ACE layout, COLMAP, NeRF transforms.json, LLFF, Middlebury) and ingest.
+
+Every reader converts on the way in to one canonical form: OpenCV camera axes, world_from_cam
+(R, centre), pinhole K plus optional OpenCV distortion (k1, k2, p1, p2[, k3]) that ingest removes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+
+log = logging.getLogger("nacr")
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".PNG", ".JPEG")
+LAYOUTS = (
+    "ACE layout ({train,test}/{rgb,poses,calibration})",
+    "COLMAP (sparse/0 or sparse/)",
+    "NeRF transforms.json",
+    "LLFF poses_bounds.npy",
+    "Middlebury *_par.txt",
+)
+OPENGL_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])
+
+
+class SceneError(ValueError):
+    """A scene on disk is missing, malformed or inconsistent; the message names the file."""
+
+
+@dataclass
+class Frame:
+    frame_id: str
+    split: str
+    image_path: Path
+    K_33: np.ndarray
+    R_world_from_cam_33: np.ndarray
+    centre_3: np.ndarray
+    width: int
+    height: int
+    distortion: np.ndarray | None = None
+    """OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) or None for a pinhole image."""
+
+
+@dataclass
+class Scene:
+    name: str
+    root: Path
+    layout: str
+    frames: list[Frame] = field(default_factory=list)
+    metric: bool = False
+    """Whether scene units are metres (enables the cm recall thresholds)."""
+
+    def split(self, name: str) -> list[Frame]:
+        return [f for f in self.frames if f.split == name]
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    long_side: int = 224
+    """Working resolution: the longer image side after resizing, in pixels."""
+    query_every: int = 8
+    """Without a dataset split, frame i (file order) is a query when i % query_every == 0."""
+
+
+# ----------------------------------------------------------------------------- scene lookup
+def resolve_scene_dir(data_root: Path, scene: str) -> Path:
+    """`Bears` finds <root>/Bears, also <root>/wayspots_bears or 7scenes_bears, any case."""
+    data_root = Path(data_root)
+    if not data_root.is_dir():
+        raise SceneError(f"{data_root}: data root does not exist")
+    want = scene.lower()
+    candidates = {p.name.lower(): p for p in data_root.iterdir() if p.is_dir()}
+    if want in candidates:
+        return candidates[want]
+    for name, p in candidates.items():
+        if re.sub(r"^(wayspots|7scenes|cambridge|12scenes)_", "", name) == want:
+            return p
+    raise SceneError(
+        f"{data_root / scene}: no such scene; scenes here: "
+        f"{sorted(p.name for p in candidates.values()) or 'none'}"
+    )
+
+
+def source_files(scene_dir: Path) -> list[Path]:
+    return sorted(p for p in Path(scene_dir).rglob("*") if p.is_file())
+
+
+def fingerprint(scene_dir: Path) -> dict:
+    """Relative path, size and mtime of every source file: a change re-keys the artifacts."""
+    scene_dir = Path(scene_dir)
+    return {
+        str(p.relative_to(scene_dir)): [p.stat().st_size, p.stat().st_mtime_ns]
+        for p in source_files(scene_dir)
+    }
+
+
+def load_scene(scene_dir: Path, query_every: int = 8) -> Scene:
+    """Detect the layout of `scene_dir` and read it."""
+    d = Path(scene_dir)
+    if not d.is_dir():
+        raise SceneError(f"{d}: scene folder does not exist")
+    if (d / "train").is_dir() and (d / "train" / "rgb").is_dir():
+        scene = read_ace(d)
+    elif (d / "sparse").is_dir():
+        scene = read_colmap(d, query_every)
+    elif (d / "transforms.json").is_file():
+        scene = read_transforms(d, query_every)
+    elif (d / "poses_bounds.npy").is_file():
+        scene = read_llff(d, query_every)
+    elif list(d.glob("*_par.txt")):
+        scene = read_middlebury(d, query_every)
+    else:
+        raise SceneError(f"{d}: no known scene layout; looked for: {'; '.join(LAYOUTS)}")
+    _check_scene(scene)
+    return scene
+
+
+def _check_scene(scene: Scene) -> None:
+    if not scene.frames:
+        raise SceneError(f"{scene.root}: scene has no frames")
+    for f in scene.frames:
+        src = f.image_path
+        if not src.is_file():
+            raise SceneError(f"{src}: image is missing")
+        if src.stat().st_size == 0:
+            raise SceneError(f"{src}: image file is empty (0 bytes)")
+        if not (
+            np.all(np.isfinite(f.K_33))
+            and np.all(np.isfinite(f.R_world_from_cam_33))
+            and np.all(np.isfinite(f.centre_3))
+        ):
+            raise SceneError(f"{src}: pose or intrinsics contain NaN or infinity")
+        if f.K_33[0, 0] <= 0 or f.K_33[1, 1] <= 0:
+            raise SceneError(
+                f"{src}: focal length must be positive, got fx={f.K_33[0, 0]}, fy={f.K_33[1, 1]}"
+            )
+        if not geo.is_rotation(f.R_world_from_cam_33, tol=1e-3):
+            raise SceneError(f"{src}: rotation is not orthonormal with det 1")
+    if not scene.split("train"):
+        raise SceneError(f"{scene.root}: scene has no mapping (train) frames")
+
+
+def _every_nth_split(n: int, query_every: int) -> list[str]:
+    return ["test" if i % query_every == 0 else "train" for i in range(n)]
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    if not path.is_file():
+        raise SceneError(f"{path}: image is missing")
+    if path.stat().st_size == 0:
+        raise SceneError(f"{path}: image file is empty (0 bytes)")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise SceneError(f"{path}: image cannot be decoded")
+    return img.shape[1], img.shape[0]
+
+
+def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        M = np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise SceneError(f"{path}: cannot parse numbers ({e})") from e
+    if M.shape != shape:
+        raise SceneError(
+            f"{path}: has {M.shape[0]} rows x {M.shape[1]} columns, "
+            f"expected {shape[0]} x {shape[1]}"
+        )
+    return M
+
+
+# ----------------------------------------------------------------------------- ACE
+def read_ace(d: Path) -> Scene:
+    scene = Scene(d.name, d, "ace", metric=True)
+    for split in ("train", "test"):
+        sd = d / split
+        if not sd.is_dir():
+            continue
+        images = sorted(p for p in (sd / "rgb").iterdir() if p.suffix in IMAGE_EXTS)
+        poses = sorted((sd / "poses").glob("*.txt"))
+        calibs = sorted((sd / "calibration").glob("*.txt"))
+        if not (len(images) == len(poses) == len(calibs)):
+            raise SceneError(
+                f"{sd}: {len(images)} images, {len(poses)} pose files and "
+                f"{len(calibs)} calibration files; they must pair one to one"
+            )
+        for img, pose, cal in zip(images, poses, calibs):
+            T = _read_matrix(pose, (4, 4))
+            w, h = _image_size(img)
+            c = np.loadtxt(cal, ndmin=2)
+            if c.size == 1:
+                K = geo.intrinsics_matrix(float(c.ravel()[0]), float(c.ravel()[0]), w / 2, h / 2)
+            elif c.shape == (3, 3):
+                K = c
+            else:
+                raise SceneError(
+                    f"{cal}: calibration must be one focal length or a 3x3 K, got shape {c.shape}"
+                )
+            scene.frames.append(
+                Frame(
+                    f"{split}/{img.stem}",
+                    "test" if split == "test" else "train",
+                    img,
+                    K,
+                    T[:3, :3],
+                    T[:3, 3],
+                    w,
+                    h,
+                )
+            )
+    return scene
+
+
+# ----------------------------------------------------------------------------- COLMAP
+_COLMAP_MODELS = {
+    # model name -> (fx, fy, cx, cy, distortion) from params
+    "SIMPLE_PINHOLE": lambda p: (p[0], p[0], p[1], p[2], None),
+    "PINHOLE": lambda p: (p[0], p[1], p[2], p[3], None),
+    "SIMPLE_RADIAL": lambda p: (p[0], p[0], p[1], p[2], np.array([p[3], 0, 0, 0])),
+    "RADIAL": lambda p: (p[0], p[0], p[1], p[2], np.array([p[3], p[4], 0, 0])),
+    "OPENCV": lambda p: (p[0], p[1], p[2], p[3], np.array(p[4:8])),
+    "FULL_OPENCV": lambda p: (p[0], p[1], p[2], p[3], np.array([*p[4:8], p[8]])),
+}
+
+
+def read_colmap(d: Path, query_every: int) -> Scene:
+    import pycolmap
+
+    model_dir = d / "sparse" / "0" if (d / "sparse" / "0").is_dir() else d / "sparse"
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as e:  # pycolmap raises its own error types
+        raise SceneError(f"{model_dir}: cannot read COLMAP model ({e})") from e
+    scene = Scene(d.name, d, "colmap")
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    splits = _every_nth_split(len(images), query_every)
+    for im, split in zip(images, splits):
+        cam = rec.cameras[im.camera_id]
+        name = cam.model.name if hasattr(cam.model, "name") else str(cam.model)
+        if name not in _COLMAP_MODELS:
+            raise SceneError(
+                f"{model_dir}: camera {im.camera_id} has model {name}; supported: "
+                f"{sorted(_COLMAP_MODELS)}"
+            )
+        fx, fy, cx, cy, dist = _COLMAP_MODELS[name](list(cam.params))
+        cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        R_cw = np.asarray(cfw.rotation.matrix())
+        t_cw = np.asarray(cfw.translation)
+        R, c = geo.invert_rt(R_cw, t_cw)
+        path = d / "images" / im.name
+        scene.frames.append(
+            Frame(
+                Path(im.name).stem,
+                split,
+                path,
+                geo.intrinsics_matrix(fx, fy, cx, cy),
+                R,
+                c,
+                int(cam.width),
+                int(cam.height),
+                dist,
+            )
+        )
+    return scene
+
+
+# ----------------------------------------------------------------------------- transforms.json
+def read_transforms(d: Path, query_every: int) -> Scene:
+    path = d / "transforms.json"
+    try:
+        meta = json.loads(path.read_text())
+        frames = meta["frames"]
+    except (json.JSONDecodeError, KeyError) as e:
+        raise SceneError(f"{path}: malformed transforms.json ({e})") from e
+    scene = Scene(d.name, d, "transforms")
+    frames = sorted(frames, key=lambda f: f["file_path"])
+    splits = _every_nth_split(len(frames), query_every)
+    for i, (fr, split) in enumerate(zip(frames, splits)):
+        get = lambda k, fr=fr: fr.get(k, meta.get(k))  # noqa: E731 - per-frame over shared
+        img = d / fr["file_path"]
+        if not img.suffix:
+            img = next(
+                (img.with_suffix(e) for e in IMAGE_EXTS if img.with_suffix(e).is_file()), img
+            )
+        try:
+            w, h = int(get("w")), int(get("h"))
+            fx = float(get("fl_x"))
+            fy = float(get("fl_y") or fx)
+            cx, cy = float(get("cx")), float(get("cy"))
+        except (TypeError, ValueError) as e:
+            raise SceneError(
+                f"{path}: frame {i} ({fr['file_path']}) lacks intrinsics (w, h, fl_x, cx, cy): {e}"
+            ) from e
+        dist = np.array([float(get(k) or 0.0) for k in ("k1", "k2", "p1", "p2")])
+        T = np.asarray(fr["transform_matrix"], dtype=np.float64)
+        if T.shape != (4, 4):
+            raise SceneError(
+                f"{path}: frame {i} transform_matrix has shape {T.shape}, expected 4 x 4"
+            )
+        R = T[:3, :3] @ OPENGL_FROM_OPENCV  # OpenGL camera axes -> OpenCV
+        scene.frames.append(
+            Frame(
+                img.stem,
+                split,
+                img,
+                geo.intrinsics_matrix(fx, fy, cx, cy),
+                R,
+                T[:3, 3],
+                w,
+                h,
+                dist if np.any(dist) else None,
+            )
+        )
+    return scene
+
+
+# ----------------------------------------------------------------------------- LLFF
+def read_llff(d: Path, query_every: int) -> Scene:
+    path = d / "poses_bounds.npy"
+    arr = np.load(path)
+    if arr.ndim != 2 or arr.shape[1] != 17:
+        raise SceneError(f"{path}: shape {arr.shape}, expected (N, 17)")
+    images = sorted(p for p in (d / "images").iterdir() if p.suffix in IMAGE_EXTS)
+    if len(images) != len(arr):
+        raise SceneError(f"{path}: {len(arr)} poses but {len(images)} images in {d / 'images'}")
+    scene = Scene(d.name, d, "llff")
+    for img, row, split in zip(images, arr, _every_nth_split(len(arr), query_every)):
+        M = row[:15].reshape(3, 5)
+        h, w, f = M[:, 4]
+        # LLFF columns are (down, right, back); OpenCV is (right, down, forward).
+        R = np.stack([M[:, 1], M[:, 0], -M[:, 2]], axis=1)
+        wi, hi = _image_size(img)
+        s = wi / w  # poses_bounds holds the full-resolution size; images may be downscaled
+        K = geo.intrinsics_matrix(f * s, f * s, wi / 2, hi / 2)
+        scene.frames.append(Frame(img.stem, split, img, K, R, M[:, 3], wi, hi))
+        _ = h
+    return scene
+
+
+# ----------------------------------------------------------------------------- Middlebury
+def read_middlebury(d: Path, query_every: int) -> Scene:
+    path = sorted(d.glob("*_par.txt"))[0]
+    lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    try:
+        n = int(lines[0][0])
+    except (IndexError, ValueError) as e:
+        raise SceneError(f"{path}: first line must be the image count") from e
+    rows = lines[1:]
+    if len(rows) != n:
+        raise SceneError(f"{path}: header says {n} images but {len(rows)} lines follow")
+    scene = Scene(d.name, d, "middlebury", metric=True)
+    rows = sorted(rows, key=lambda r: r[0])
+    for i, (r, split) in enumerate(zip(rows, _every_nth_split(n, query_every))):
+        if len(r) != 22:
+            raise SceneError(f"{path}: line {i + 2} has {len(r)} fields, expected 22")
+        vals = np.array(r[1:], dtype=np.float64)
+        K, R_cw, t_cw = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:]
+        R, c = geo.invert_rt(R_cw, t_cw)
+        img = d / r[0]
+        w, h = _image_size(img)
+        scene.frames.append(Frame(img.stem, split, img, K, R, c, w, h))
+    return scene
+
+
+# ----------------------------------------------------------------------------- ingest
+def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
+    s = long_side / max(width, height)
+    return max(1, round(width * s)), max(1, round(height * s))
+
+
+def load_image(frame: Frame) -> np.ndarray:
+    """RGB uint8 image of a frame, undistorted (same K) when it has distortion."""
+    bgr = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SceneError(f"{frame.image_path}: image cannot be decoded")
+    if bgr.shape[1] != frame.width or bgr.shape[0] != frame.height:
+        raise SceneError(
+            f"{frame.image_path}: image is {bgr.shape[1]}x{bgr.shape[0]}, but the "
+            f"calibration says {frame.width}x{frame.height}"
+        )
+    if frame.distortion is not None:
+        bgr = cv2.undistort(bgr, frame.K_33, np.asarray(frame.distortion, dtype=np.float64))
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
+    """Write resized, undistorted images and the frames table columns (returned)."""
+    img_dir = out_dir / "images"
+    img_dir.mkdir(parents=True)
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "frame_id",
+            "split",
+            "image_path",
+            "width",
+            "height",
+            "fx",
+            "fy",
+            "cx",
+            "cy",
+            "qw",
+            "qx",
+            "qy",
+            "qz",
+            "tx",
+            "ty",
+            "tz",
+            "appearance_id",
+            "appearance_code",
+        )
+    }
+    train_index = 0
+    for i, f in enumerate(scene.frames):
+        rgb = load_image(f)
+        w, h = working_size(f.width, f.height, config.long_side)
+        sx, sy = w / f.width, h / f.height
+        small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        name = f"{i:05d}.png"
+        cv2.imwrite(str(img_dir / name), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
+        q = geo.quat_from_rotation(f.R_world_from_cam_33)
+        cols["frame_id"].append(f.frame_id)
+        cols["split"].append(f.split)
+        cols["image_path"].append(f"images/{name}")
+        cols["width"].append(w)
+        cols["height"].append(h)
+        # Pixel centres at +0.5: scaling maps edge to edge, so cx' = cx * s.
+        cols["fx"].append(f.K_33[0, 0] * sx)
+        cols["fy"].append(f.K_33[1, 1] * sy)
+        cols["cx"].append(f.K_33[0, 2] * sx)
+        cols["cy"].append(f.K_33[1, 2] * sy)
+        for k, v in zip(("qw", "qx", "qy", "qz"), q):
+            cols[k].append(float(v))
+        for k, v in zip(("tx", "ty", "tz"), f.centre_3):
+            cols[k].append(float(v))
+        cols["appearance_id"].append(train_index if f.split == "train" else None)
+        cols["appearance_code"].append(None)
+        train_index += f.split == "train"
+        if (i + 1) % 20 == 0 or i + 1 == len(scene.frames):
+            log.info("ingest %s: %d/%d images", scene.name, i + 1, len(scene.frames))
+    return cols

@@ -1,0 +1,204 @@
+"""The built-in `demo` scene: a procedural textured room rendered by exact ray casting.
+
+A 4 x 3 x 2.5 m room (x in [-2, 2], y in [-1.5, 1.5], z in [0, 2.5], z up) with textured walls,
+floor, ceiling, three boxes and two spheres. Handheld-like mapping sequences and a separate query
+sequence move through the free middle of the room; the query sequence can be lit differently.
+Written in ACE layout, so the ordinary reader ingests it. Deterministic from the seed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import uuid
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+
+log = logging.getLogger("nacr")
+
+ROOM_MIN = np.array([-2.0, -1.5, 0.0])
+ROOM_MAX = np.array([2.0, 1.5, 2.5])
+# Axis-aligned boxes (min, max) standing on the floor near the walls, and spheres (centre, r).
+BOXES = [
+    (np.array([-1.9, -1.4, 0.0]), np.array([-1.2, -0.6, 0.9])),
+    (np.array([1.1, 0.7, 0.0]), np.array([1.9, 1.4, 1.3])),
+    (np.array([0.2, -1.45, 0.0]), np.array([1.0, -1.0, 0.6])),
+]
+SPHERES = [(np.array([-1.4, 1.0, 0.5]), 0.45), (np.array([1.5, -0.8, 1.6]), 0.3)]
+N_SURFACES = 6 + len(BOXES) + len(SPHERES)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    width: int = 192
+    """Generated image width in pixels (the preset's working resolution or larger)."""
+    height: int = 144
+    """Generated image height in pixels."""
+    mapping_sequences: int = 2
+    """Number of mapping sequences (ACE train split)."""
+    frames_per_sequence: int = 40
+    """Frames per mapping sequence."""
+    query_frames: int = 12
+    """Frames in the query sequence (ACE test split)."""
+    lighting_change: float = 0.15
+    """Relative brightness/tint change of the query sequence (0 = same lighting)."""
+    seed: int = 0
+    """Seed of the textures and trajectories."""
+
+
+def _texture_params(seed: int):
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0.25, 0.75, size=(N_SURFACES, 3))
+    freqs = rng.normal(size=(N_SURFACES, 6, 3)) * rng.uniform(1.5, 9.0, size=(N_SURFACES, 6, 1))
+    phases = rng.uniform(0, 2 * np.pi, size=(N_SURFACES, 6))
+    amps = rng.uniform(0.05, 0.2, size=(N_SURFACES, 6, 3))
+    checker = rng.uniform(0.25, 0.6, size=N_SURFACES)
+    return base, freqs, phases, amps, checker
+
+
+def surface_colour(points_N3: np.ndarray, surface_N: np.ndarray, seed: int) -> np.ndarray:
+    """Texture colour (RGB in [0, 1]) of surface `surface_N` at world points."""
+    base, freqs, phases, amps, checker = _texture_params(seed)
+    f, ph, a = freqs[surface_N], phases[surface_N], amps[surface_N]
+    waves = np.sin(np.einsum("nkj,nj->nk", f, points_N3) + ph)  # (N, 6)
+    col = base[surface_N] + np.einsum("nk,nkc->nc", waves, a)
+    cells = np.floor(points_N3 / checker[surface_N, None]).sum(1)
+    col = col * np.where(cells % 2 == 0, 1.0, 0.7)[:, None]
+    return np.clip(col, 0.0, 1.0)
+
+
+def cast(origins_N3: np.ndarray, dirs_N3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact first hit of rays inside the room: (distance t_N, surface index_N)."""
+    o, d = np.asarray(origins_N3, float), np.asarray(dirs_N3, float)
+    n = len(o)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        # Room (from inside): exit distance along each axis; surfaces 0..5 = -x,+x,-y,+y,-z,+z.
+        t_lo, t_hi = (ROOM_MIN - o) * inv, (ROOM_MAX - o) * inv
+        t_exit = np.where(d > 0, t_hi, t_lo)
+        t_exit = np.where(np.isfinite(t_exit) & (t_exit > 0), t_exit, np.inf)
+        axis = np.argmin(t_exit, axis=1)
+        t = t_exit[np.arange(n), axis]
+        surf = 2 * axis + (d[np.arange(n), axis] > 0)
+        for k, (bmin, bmax) in enumerate(BOXES):
+            a, b = (bmin - o) * inv, (bmax - o) * inv
+            tn, tf = np.minimum(a, b).max(1), np.maximum(a, b).min(1)
+            hit = (tn <= tf) & (tn > 1e-9) & (tn < t)
+            t, surf = np.where(hit, tn, t), np.where(hit, 6 + k, surf)
+    for k, (c, r) in enumerate(SPHERES):
+        oc = o - c
+        b = (oc * d).sum(1)
+        disc = b * b - ((oc * oc).sum(1) - r * r)
+        tn = -b - np.sqrt(np.maximum(disc, 0))
+        hit = (disc > 0) & (tn > 1e-9) & (tn < t)
+        t, surf = np.where(hit, tn, t), np.where(hit, 6 + len(BOXES) + k, surf)
+    return t, surf
+
+
+def render(K_33, R_wfc_33, centre_3, width, height, seed, gain_3=(1.0, 1.0, 1.0)):
+    """RGB float image of the room seen by a pinhole camera (one ray per pixel centre)."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    d = geo.cam_directions(uv, K_33) @ R_wfc_33.T
+    o = np.broadcast_to(centre_3, d.shape)
+    t, surf = cast(o, d)
+    col = surface_colour(o + t[:, None] * d, surf, seed) * np.asarray(gain_3)
+    return np.clip(col, 0, 1).reshape(height, width, 3)
+
+
+def look_at(centre_3, target_3, up_3=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """world_from_cam rotation of an OpenCV camera at centre looking at target (y down)."""
+    z = np.asarray(target_3, float) - centre_3
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up_3)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def trajectory(rng: np.random.Generator, n: int, phase: float, radius: float, height: float):
+    """A handheld-like loop: centres on a wobbly ellipse, looking outwards at the walls."""
+    s = np.linspace(0, 2 * np.pi, n, endpoint=False) + phase
+    wob = rng.normal(scale=0.03, size=(n, 3)).cumsum(0) * 0.3
+    centres = (
+        np.stack([radius * 1.3 * np.cos(s), radius * np.sin(s), height + 0.15 * np.sin(3 * s)], 1)
+        + wob
+    )
+    out = []
+    for i, c in enumerate(centres):
+        yaw = s[i] + 0.6 * np.sin(2 * s[i]) + rng.normal(scale=0.05)
+        target = c + np.array([np.cos(yaw), np.sin(yaw), rng.normal(scale=0.15) - 0.1])
+        R = look_at(c, target) @ geo.rotation_from_axis_angle([0, 0, rng.normal(scale=0.05)])
+        out.append((R, c))
+    return out
+
+
+def intrinsics(config: DemoConfig) -> np.ndarray:
+    f = 0.9 * config.width
+    return geo.intrinsics_matrix(f, f, config.width / 2, config.height / 2)
+
+
+def generate(root: Path, config: DemoConfig) -> Path:
+    """Write the demo scene in ACE layout under `root` (atomically) and return it."""
+    root = Path(root)
+    if (root / "demo.json").is_file():
+        return root
+    rng = np.random.default_rng(config.seed + 1)
+    K = intrinsics(config)
+    seqs = [
+        (
+            "train",
+            f"seq{i + 1}",
+            trajectory(
+                rng,
+                config.frames_per_sequence,
+                phase=i * 0.7,
+                radius=0.5 + 0.2 * i,
+                height=1.2 + 0.2 * i,
+            ),
+            (1.0, 1.0, 1.0),
+        )
+        for i in range(config.mapping_sequences)
+    ]
+    lc = config.lighting_change
+    seqs.append(
+        (
+            "test",
+            "seq9",
+            trajectory(rng, config.query_frames, phase=0.35, radius=0.6, height=1.3),
+            (1 - lc, 1 - lc / 2, 1 + lc / 2),
+        )
+    )
+    tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:6]}")
+    for split, _, _, _ in seqs:
+        for sub in ("rgb", "poses", "calibration"):
+            (tmp / split / sub).mkdir(parents=True, exist_ok=True)
+    try:
+        for split, seq, traj, gain in seqs:
+            for i, (R, c) in enumerate(traj):
+                img = render(K, R, c, config.width, config.height, config.seed, gain)
+                stem = f"{seq}-frame-{i:06d}"
+                cv2.imwrite(
+                    str(tmp / split / "rgb" / f"{stem}.color.png"),
+                    cv2.cvtColor((img * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR),
+                )
+                np.savetxt(tmp / split / "poses" / f"{stem}.pose.txt", geo.make_4x4(R, c))
+                np.savetxt(tmp / split / "calibration" / f"{stem}.calibration.txt", K)
+            log.info("demo: rendered %s/%s (%d frames)", split, seq, len(traj))
+        (tmp / "demo.json").write_text(json.dumps(asdict(config), indent=2))
+        root.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(tmp, root)
+        except OSError:  # a concurrent generator won the race; its scene is identical
+            if not (root / "demo.json").is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root

@@ -1,0 +1,294 @@
+"""Camera geometry: transforms, quaternions, Plücker rays, pose from rays, pose errors.
+
+Conventions (DESIGN.md): OpenCV camera axes, pixel centres at +0.5, transforms named by
+direction. ``world_from_cam`` is (R_33, c_3): a camera-frame vector v maps to R v + c, and c is
+the camera centre. A ray is Plücker (d, m) with unit world direction d and moment m = c x d.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+# ----------------------------------------------------------------------------- transforms
+def make_4x4(R_33: np.ndarray, t_3: np.ndarray) -> np.ndarray:
+    T_44 = np.eye(4)
+    T_44[:3, :3] = R_33
+    T_44[:3, 3] = t_3
+    return T_44
+
+
+def invert_rt(R_33: np.ndarray, t_3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of A_from_B -> (R, t) of B_from_A."""
+    return R_33.T, -R_33.T @ t_3
+
+
+def quat_from_rotation(R_N33: np.ndarray) -> np.ndarray:
+    """Rotation matrices -> unit quaternions (qw, qx, qy, qz) with qw >= 0. Shape (..., 4)."""
+    R = np.asarray(R_N33, dtype=np.float64)
+    flat = R.reshape(-1, 3, 3)
+    # Shepperd: pick the largest of 4 candidate denominators per matrix for stability.
+    tr = np.trace(flat, axis1=1, axis2=2)
+    diag = np.stack([tr, flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2]], axis=1)
+    k = np.argmax(diag, axis=1)
+    q = np.empty((flat.shape[0], 4))
+    for i, Ri in enumerate(flat):
+        if k[i] == 0:
+            s = np.sqrt(1.0 + tr[i]) * 2
+            q[i] = [
+                0.25 * s,
+                (Ri[2, 1] - Ri[1, 2]) / s,
+                (Ri[0, 2] - Ri[2, 0]) / s,
+                (Ri[1, 0] - Ri[0, 1]) / s,
+            ]
+        elif k[i] == 1:
+            s = np.sqrt(1.0 + Ri[0, 0] - Ri[1, 1] - Ri[2, 2]) * 2
+            q[i] = [
+                (Ri[2, 1] - Ri[1, 2]) / s,
+                0.25 * s,
+                (Ri[0, 1] + Ri[1, 0]) / s,
+                (Ri[0, 2] + Ri[2, 0]) / s,
+            ]
+        elif k[i] == 2:
+            s = np.sqrt(1.0 + Ri[1, 1] - Ri[0, 0] - Ri[2, 2]) * 2
+            q[i] = [
+                (Ri[0, 2] - Ri[2, 0]) / s,
+                (Ri[0, 1] + Ri[1, 0]) / s,
+                0.25 * s,
+                (Ri[1, 2] + Ri[2, 1]) / s,
+            ]
+        else:
+            s = np.sqrt(1.0 + Ri[2, 2] - Ri[0, 0] - Ri[1, 1]) * 2
+            q[i] = [
+                (Ri[1, 0] - Ri[0, 1]) / s,
+                (Ri[0, 2] + Ri[2, 0]) / s,
+                (Ri[1, 2] + Ri[2, 1]) / s,
+                0.25 * s,
+            ]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def rotation_from_quat(q_N4: np.ndarray) -> np.ndarray:
+    """Quaternions (qw, qx, qy, qz), normalised first, -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(q_N4, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    R = np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def rotation_from_axis_angle(axis_angle_3: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vector (radians) -> 3x3 matrix."""
+    v = np.asarray(axis_angle_3, dtype=np.float64)
+    theta = np.linalg.norm(v)
+    if theta < 1e-12:
+        return np.eye(3) + skew(v)
+    k = skew(v / theta)
+    return np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * k @ k
+
+
+def skew(v_3: np.ndarray) -> np.ndarray:
+    x, y, z = v_3
+    return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]], dtype=np.float64)
+
+
+def is_rotation(R_33: np.ndarray, tol: float = 1e-4) -> bool:
+    R = np.asarray(R_33, dtype=np.float64)
+    return bool(
+        np.all(np.isfinite(R))
+        and np.abs(R @ R.T - np.eye(3)).max() < tol
+        and abs(np.linalg.det(R) - 1) < tol
+    )
+
+
+def nearest_rotation(M_33: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M_33)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+# ----------------------------------------------------------------------------- rays
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+
+
+def patch_centres(width: int, height: int, patch: int) -> np.ndarray:
+    """Pixel coordinates (u, v) of the centres of a patch grid, row-major. Shape (N, 2).
+
+    Pixel centres are at +0.5, so the centre of the patch covering pixels [0, p) is p / 2.
+    """
+    nu, nv = width // patch, height // patch
+    u = (np.arange(nu) + 0.5) * patch
+    v = (np.arange(nv) + 0.5) * patch
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([uu.ravel(), vv.ravel()], axis=1)
+
+
+def cam_directions(uv_N2: np.ndarray, K_33: np.ndarray) -> np.ndarray:
+    """Unit camera-frame directions through pixel coordinates (u, v)."""
+    uv1 = np.concatenate([uv_N2, np.ones((len(uv_N2), 1))], axis=1)
+    d = uv1 @ np.linalg.inv(K_33).T
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def plucker_rays(
+    uv_N2: np.ndarray, K_33: np.ndarray, R_world_from_cam_33: np.ndarray, centre_3: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Plücker rays (d_N3 unit world directions, m_N3 = c x d) through pixels (u, v)."""
+    d = cam_directions(uv_N2, K_33) @ R_world_from_cam_33.T
+    m = np.cross(np.broadcast_to(centre_3, d.shape), d)
+    return d, m
+
+
+# ----------------------------------------------------------------------------- solvers
+def centre_from_rays(
+    d_N3: np.ndarray, m_N3: np.ndarray, w_N: np.ndarray | None = None
+) -> np.ndarray:
+    """Weighted least-squares point nearest to all rays: solves [d]x c = -m.
+
+    With unit d, the normal equations are sum w (I - d d^T) c = sum w (d x m).
+    Batched: d (..., N, 3), m (..., N, 3), w (..., N) -> c (..., 3).
+    """
+    if w_N is None:
+        w_N = np.ones(d_N3.shape[:-1])
+    eye = np.eye(3)
+    A = np.einsum("...n,...nij->...ij", w_N, eye - d_N3[..., :, None] * d_N3[..., None, :])
+    b = np.einsum("...n,...ni->...i", w_N, np.cross(d_N3, m_N3))
+    A = A + 1e-12 * eye  # degenerate (parallel rays) -> finite answer, caught by RANSAC scoring
+    return np.linalg.solve(A, b[..., None])[..., 0]
+
+
+def rotation_from_directions(
+    cam_N3: np.ndarray, world_N3: np.ndarray, w_N: np.ndarray | None = None
+) -> np.ndarray:
+    """Weighted orthogonal Procrustes: R maximising sum w <world, R cam>. Batched over (...)."""
+    if w_N is None:
+        w_N = np.ones(cam_N3.shape[:-1])
+    M = np.einsum("...n,...ni,...nj->...ij", w_N, world_N3, cam_N3)
+    U, _, Vt = np.linalg.svd(M)
+    det = np.linalg.det(U @ Vt)
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = np.sign(det) + (det == 0)
+    return (U * D[..., None, :]) @ Vt
+
+
+def ray_distance(centre_H3: np.ndarray, d_N3: np.ndarray, m_N3: np.ndarray) -> np.ndarray:
+    """Distance of each hypothesis centre (H, 3) to each ray (N): ||c x d - m||. Shape (H, N)."""
+    return np.linalg.norm(np.cross(centre_H3[:, None, :], d_N3[None]) - m_N3[None], axis=-1)
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    hypotheses: int = 256
+    """Number of minimal-sample hypotheses per solver."""
+    centre_threshold: float = 0.02
+    """Inlier distance of a ray from the centre, in units of the scene scale (fraction)."""
+    angle_threshold_deg: float = 2.0
+    """Inlier angle between a predicted world direction and R times its camera direction (deg)."""
+    refine_iterations: int = 2
+    """Re-estimation rounds on the inlier set after the best hypothesis."""
+
+
+@dataclass
+class PoseFromRays:
+    R_world_from_cam_33: np.ndarray
+    centre_3: np.ndarray
+    centre_inliers_N: np.ndarray
+    rotation_inliers_N: np.ndarray
+
+
+def solve_pose(
+    cam_dirs_N3: np.ndarray,
+    d_N3: np.ndarray,
+    m_N3: np.ndarray,
+    conf_d_N: np.ndarray,
+    conf_m_N: np.ndarray,
+    scene_scale: float,
+    config: RansacConfig,
+    rng: np.random.Generator,
+) -> PoseFromRays:
+    """World-from-camera pose from predicted Plücker rays by two confidence-weighted RANSACs.
+
+    The centre comes from the moments (2-ray minimal samples), the rotation from the directions
+    (2-direction minimal samples). Samples are drawn with probability proportional to the
+    confidences and hypotheses are scored by the summed confidence of their inliers.
+    """
+    n = len(d_N3)
+    if n < 3:
+        raise ValueError(f"solve_pose needs at least 3 rays, got {n}")
+    d = d_N3 / np.linalg.norm(d_N3, axis=1, keepdims=True)
+    wd = np.clip(conf_d_N, 1e-12, None)
+    wm = np.clip(conf_m_N, 1e-12, None)
+    H = config.hypotheses
+
+    # --- centre
+    idx = _sample_pairs(rng, wm, H)
+    centres = centre_from_rays(d[idx], m_N3[idx])
+    thr = config.centre_threshold * scene_scale
+    dist = ray_distance(centres, d, m_N3)
+    best = np.argmax(((dist < thr) * wm).sum(1))
+    c = centres[best]
+    for _ in range(config.refine_iterations):
+        inl_c = ray_distance(c[None], d, m_N3)[0] < thr
+        if inl_c.sum() >= 2:
+            c = centre_from_rays(d[inl_c], m_N3[inl_c], wm[inl_c])
+    inl_c = ray_distance(c[None], d, m_N3)[0] < thr
+
+    # --- rotation
+    idx = _sample_pairs(rng, wd, H)
+    Rs = rotation_from_directions(cam_dirs_N3[idx], d[idx])
+    cos_thr = np.cos(np.deg2rad(config.angle_threshold_deg))
+    cosang = np.einsum("hij,nj,ni->hn", Rs, cam_dirs_N3, d)
+    best = np.argmax(((cosang > cos_thr) * wd).sum(1))
+    R = Rs[best]
+    for _ in range(config.refine_iterations):
+        inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+        if inl_r.sum() >= 2:
+            R = rotation_from_directions(cam_dirs_N3[inl_r], d[inl_r], wd[inl_r])
+    inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+    return PoseFromRays(R, c, inl_c, inl_r)
+
+
+def _sample_pairs(rng: np.random.Generator, w_N: np.ndarray, H: int) -> np.ndarray:
+    """H pairs of distinct ray indices, drawn with probability proportional to w."""
+    p = w_N / w_N.sum()
+    a = rng.choice(len(w_N), size=H, p=p)
+    b = rng.choice(len(w_N), size=H, p=p)
+    clash = a == b
+    b[clash] = (b[clash] + 1 + rng.integers(0, len(w_N) - 1, clash.sum())) % len(w_N)
+    return np.stack([a, b], axis=1)
+
+
+# ----------------------------------------------------------------------------- errors
+def rotation_error_deg(R_est_33: np.ndarray, R_gt_33: np.ndarray) -> float:
+    """Angle of R_est R_gt^T in degrees."""
+    cos = (np.trace(R_est_33 @ R_gt_33.T) - 1) / 2
+    return float(np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def translation_error(c_est_3: np.ndarray, c_gt_3: np.ndarray) -> float:
+    """Distance between camera centres, in scene units."""
+    return float(np.linalg.norm(np.asarray(c_est_3) - np.asarray(c_gt_3)))
+
+
+def scene_scale(centres_N3: np.ndarray) -> float:
+    """Median distance of camera centres from their centroid (the scale for relative errors)."""
+    c = np.asarray(centres_N3, dtype=np.float64)
+    return float(np.median(np.linalg.norm(c - c.mean(0), axis=1)))

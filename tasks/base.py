@@ -1,0 +1,282 @@
+"""Versioned, atomic artifacts: the base every stage task derives from.
+
+An artifact lives at ``<artifact_root>/<scene>/<Stage>/<version>/``. The version is a short hash
+of the stage name, its significant parameters, the resolved component config, a per-stage code
+version and the versions of everything it requires. A task builds into a temporary directory and
+renames it into place as its last step, so a crash never leaves a directory that looks complete;
+``latest`` is a symlink to the newest complete version, replaced atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import hashlib
+import json
+import logging
+import os
+import shutil
+import socket
+import time
+import uuid
+from importlib import metadata
+from pathlib import Path
+
+import luigi
+
+from data_contracts import ContractError, read_manifest, validate_manifest
+
+log = logging.getLogger("nacr")
+
+PACKAGES = ("torch", "numpy", "pyarrow", "luigi", "pycolmap", "opencv-python-headless")
+
+
+class nacr(luigi.Config):  # noqa: N801 - the section name in luigi.cfg is [nacr]
+    data_root = luigi.Parameter(default="data", description="folder of scenes (NACR_DATA_ROOT)")
+    artifact_root = luigi.Parameter(
+        default="artifacts", description="where artifacts go (NACR_ARTIFACT_ROOT)"
+    )
+    preset = luigi.Parameter(default="cpu", description="preset name (NACR_PRESET)")
+
+
+def settings() -> dict[str, str]:
+    """[nacr] from luigi.cfg, overridden by NACR_DATA_ROOT / NACR_ARTIFACT_ROOT / NACR_PRESET."""
+    cfg = nacr()
+    return {
+        "data_root": os.environ.get("NACR_DATA_ROOT", cfg.data_root),
+        "artifact_root": os.environ.get("NACR_ARTIFACT_ROOT", cfg.artifact_root),
+        "preset": os.environ.get("NACR_PRESET", cfg.preset),
+    }
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _jsonable(value):
+    if dataclasses.is_dataclass(value):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
+
+
+class ArtifactTask(luigi.Task):
+    """A stage that materialises one versioned artifact directory.
+
+    Subclasses set CODE_VERSION (bump it when the stage's output changes for the same inputs),
+    implement ``requires()`` and ``build(out_dir) -> figures``, and may override ``config()``
+    (the resolved component config, part of the version) and ``fingerprint()``.
+    """
+
+    scene = luigi.Parameter(description="scene name under the data root")
+    preset = luigi.Parameter(default="", description="preset name; empty: [nacr] preset")
+    device = luigi.Parameter(
+        default="",
+        significant=False,
+        description="torch device; empty: cuda when available, else cpu",
+    )
+
+    CODE_VERSION = 1
+    resources = {}
+
+    # ------------------------------------------------------------------ identity
+    @property
+    def preset_name(self) -> str:
+        return self.preset or settings()["preset"]
+
+    @property
+    def torch_device(self) -> str:
+        if self.device:
+            return self.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def config(self):
+        """The resolved component config this stage runs with (a dataclass), or None."""
+        return None
+
+    def fingerprint(self) -> dict:
+        """Extra inputs that key the version (IngestScene: the source files)."""
+        return {}
+
+    def upstream(self) -> dict[str, ArtifactTask]:
+        req = self.requires()
+        if req is None:
+            return {}
+        if isinstance(req, dict):
+            return dict(req)
+        if isinstance(req, ArtifactTask):
+            return {req.get_task_family(): req}
+        return {t.get_task_family(): t for t in req}
+
+    def significant_params(self) -> dict:
+        out = {}
+        for name, param in self.get_params():
+            if param.significant and name != "preset":
+                out[name] = param.serialize(getattr(self, name))
+        out["preset"] = self.preset_name
+        return out
+
+    def version(self) -> str:
+        if getattr(self, "_version", None) is None:
+            key = {
+                "stage": self.get_task_family(),
+                "params": self.significant_params(),
+                "config": _jsonable(self.config()),
+                "code_version": self.CODE_VERSION,
+                "upstream": {k: t.version() for k, t in sorted(self.upstream().items())},
+                "fingerprint": self.fingerprint(),
+            }
+            digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+            self._version = digest[:12]
+        return self._version
+
+    # ------------------------------------------------------------------ paths
+    @property
+    def stage_dir(self) -> Path:
+        return Path(settings()["artifact_root"]) / self.scene / self.get_task_family()
+
+    @property
+    def artifact_dir(self) -> Path:
+        return self.stage_dir / self.version()
+
+    def output(self):
+        return luigi.LocalTarget(str(self.artifact_dir / "manifest.json"))
+
+    def upstream_dir(self, name: str) -> Path:
+        return self.upstream()[name].artifact_dir
+
+    # ------------------------------------------------------------------ completeness
+    def complete(self) -> bool:
+        manifest_path = self.artifact_dir / "manifest.json"
+        if not manifest_path.is_file():
+            return False
+        problem = verify_artifact(self.artifact_dir)
+        if problem:
+            log.warning("%s: %s; rebuilding", self.artifact_dir, problem)
+            quarantine(self.artifact_dir)
+            return False
+        return True
+
+    # ------------------------------------------------------------------ run
+    def build(self, out_dir: Path) -> dict:
+        raise NotImplementedError
+
+    def run(self):
+        self.stage_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.stage_dir / f".tmp-{self.version()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        started, t0 = dt.datetime.now(dt.UTC), time.time()
+        log.info(
+            "%s[%s] %s: building into %s", self.get_task_family(), self.scene, self.version(), tmp
+        )
+        try:
+            figures = self.build(tmp) or {}
+            manifest = {
+                "stage": self.get_task_family(),
+                "scene": self.scene,
+                "version": self.version(),
+                "parameters": {**self.significant_params(), "config": _jsonable(self.config())},
+                "upstream": {k: t.version() for k, t in sorted(self.upstream().items())},
+                "code_version": self.CODE_VERSION,
+                "started": started.isoformat(),
+                "finished": dt.datetime.now(dt.UTC).isoformat(),
+                "duration_s": float(time.time() - t0),
+                "host": socket.gethostname(),
+                "packages": _package_versions(),
+                "figures": _jsonable(figures),
+                "files": {
+                    str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+                    for p in sorted(tmp.rglob("*"))
+                    if p.is_file()
+                },
+            }
+            validate_manifest(manifest, tmp / "manifest.json")
+            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+            _fsync_dir(tmp)
+            final = self.artifact_dir
+            if final.exists():  # a concurrent run finished the same version first
+                log.info("%s already complete; discarding this build", final)
+                shutil.rmtree(tmp)
+            else:
+                os.rename(tmp, final)
+            set_latest(self.stage_dir, self.version())
+            log.info(
+                "%s[%s] %s: done in %.1f s %s",
+                self.get_task_family(),
+                self.scene,
+                self.version(),
+                time.time() - t0,
+                _short(figures),
+            )
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+
+
+def set_latest(stage_dir: Path, version: str) -> None:
+    link = stage_dir / "latest"
+    tmp = stage_dir / f".latest-{uuid.uuid4().hex[:8]}"
+    os.symlink(version, tmp)
+    os.replace(tmp, link)
+
+
+def verify_artifact(artifact_dir: Path) -> str | None:
+    """None when the artifact's files match its manifest; else what is wrong."""
+    try:
+        manifest = read_manifest(artifact_dir / "manifest.json")
+    except ContractError as e:
+        return str(e)
+    for rel, info in manifest["files"].items():
+        p = artifact_dir / rel
+        if not p.is_file():
+            return f"{rel} is missing"
+        if p.stat().st_size != info["bytes"] or _sha256(p) != info["sha256"]:
+            return f"{rel} does not match its recorded checksum"
+    return None
+
+
+def quarantine(artifact_dir: Path) -> None:
+    """Move a broken artifact aside (never delete evidence) so that it is rebuilt."""
+    target = artifact_dir.with_name(f".broken-{artifact_dir.name}-{uuid.uuid4().hex[:6]}")
+    try:
+        os.rename(artifact_dir, target)
+    except OSError:
+        pass
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _package_versions() -> dict:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _short(figures: dict) -> str:
+    items = [
+        f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+        for k, v in figures.items()
+        if isinstance(v, (int, float, str))
+    ]
+    return ", ".join(items[:8])

@@ -1,0 +1,304 @@
+"""Every reader on tiny fixtures with known poses, the real scenes, bad input, the demo."""
+
+import json
+from pathlib import Path
+
+import cv2
+import luigi
+import numpy as np
+import pytest
+
+import data_contracts as dc
+from nacr_core import datasets, demo
+from nacr_core import geometry as geo
+from tests.conftest import shared_scene
+
+W, H = 40, 30
+
+
+def fmt(values) -> str:
+    return " ".join(f"{float(x):.17g}" for x in values)
+
+
+K = geo.intrinsics_matrix(50.0, 52.0, 19.5, 15.25)
+
+
+def poses(n=5, seed=0):
+    rng = np.random.default_rng(seed)
+    return [(geo.rotation_from_quat(rng.normal(size=4)), rng.uniform(-1, 1, 3)) for _ in range(n)]
+
+
+def write_img(path: Path, seed=0):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img = np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    cv2.imwrite(str(path), img)
+
+
+def write_ace(d: Path, ps, focal_only=False):
+    for i, (R, c) in enumerate(ps):
+        split = "test" if i == 0 else "train"
+        write_img(d / split / "rgb" / f"f{i:03d}.color.png", i)
+        (d / split / "poses").mkdir(parents=True, exist_ok=True)
+        (d / split / "calibration").mkdir(parents=True, exist_ok=True)
+        np.savetxt(d / split / "poses" / f"f{i:03d}.pose.txt", geo.make_4x4(R, c))
+        np.savetxt(
+            d / split / "calibration" / f"f{i:03d}.calibration.txt", [K[0, 0]] if focal_only else K
+        )
+
+
+def write_colmap(d: Path, ps, model="PINHOLE", params=None):
+    (d / "sparse" / "0").mkdir(parents=True)
+    params = params or [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    (d / "sparse/0/cameras.txt").write_text(f"1 {model} {W} {H} {fmt(params)}\n")
+    lines = []
+    for i, (R, c) in enumerate(ps):
+        R_cw, t_cw = geo.invert_rt(R, c)
+        q = geo.quat_from_rotation(R_cw)
+        lines.append(f"{i + 1} {fmt(q)} {fmt(t_cw)} 1 f{i:03d}.png")
+        lines.append("")
+        write_img(d / "images" / f"f{i:03d}.png", i)
+    (d / "sparse/0/images.txt").write_text("\n".join(lines) + "\n")
+    (d / "sparse/0/points3D.txt").write_text("")
+
+
+def write_transforms(d: Path, ps, dist=None):
+    frames = []
+    for i, (R, c) in enumerate(ps):
+        T = geo.make_4x4(R @ np.diag([1.0, -1, -1]), c)  # OpenCV -> OpenGL camera axes
+        frames.append({"file_path": f"images/f{i:03d}.png", "transform_matrix": T.tolist()})
+        write_img(d / "images" / f"f{i:03d}.png", i)
+    meta = {
+        "w": W,
+        "h": H,
+        "fl_x": K[0, 0],
+        "fl_y": K[1, 1],
+        "cx": K[0, 2],
+        "cy": K[1, 2],
+        "frames": frames,
+        **(dist or {}),
+    }
+    (d / "transforms.json").write_text(json.dumps(meta))
+
+
+def write_llff(d: Path, ps):
+    rows = []
+    for i, (R, c) in enumerate(ps):
+        M = np.concatenate(
+            [
+                np.stack([R[:, 1], R[:, 0], -R[:, 2]], 1),
+                c[:, None],
+                np.array([[H], [W], [K[0, 0]]]),
+            ],
+            1,
+        )
+        rows.append(np.concatenate([M.ravel(), [0.1, 10.0]]))
+        write_img(d / "images" / f"f{i:03d}.png", i)
+    np.save(d / "poses_bounds.npy", np.array(rows))
+
+
+def write_middlebury(d: Path, ps):
+    lines = [str(len(ps))]
+    for i, (R, c) in enumerate(ps):
+        R_cw, t_cw = geo.invert_rt(R, c)
+        vals = [*K.ravel(), *R_cw.ravel(), *t_cw]
+        lines.append(f"f{i:03d}.png " + fmt(vals))
+        write_img(d / f"f{i:03d}.png", i)
+    (d / "scene_par.txt").write_text("\n".join(lines) + "\n")
+
+
+WRITERS = {
+    "ace": write_ace,
+    "colmap": write_colmap,
+    "transforms": write_transforms,
+    "llff": write_llff,
+    "middlebury": write_middlebury,
+}
+
+
+@pytest.mark.parametrize("layout", sorted(WRITERS))
+def test_reader_recovers_known_poses_and_intrinsics(tmp_path, layout):
+    ps = poses()
+    WRITERS[layout](tmp_path, ps)
+    scene = datasets.load_scene(tmp_path)
+    assert scene.layout == layout
+    by_name = {f.image_path.name.split(".")[0]: f for f in scene.frames}
+    for i, (R, c) in enumerate(ps):
+        f = by_name[f"f{i:03d}"]
+        assert np.allclose(f.R_world_from_cam_33, R, atol=1e-6)
+        assert np.allclose(f.centre_3, c, atol=1e-6)
+        if layout != "llff":  # LLFF has one focal and a centred principal point
+            assert np.allclose(f.K_33, K, atol=1e-9)
+    assert [f.split for f in sorted(scene.frames, key=lambda f: f.image_path.name)][0] == "test"
+
+
+def test_ace_single_focal_calibration(tmp_path):
+    write_ace(tmp_path, poses(), focal_only=True)
+    f = datasets.load_scene(tmp_path).frames[0]
+    assert np.allclose(f.K_33, geo.intrinsics_matrix(50, 50, W / 2, H / 2))
+
+
+def test_two_formats_ingest_to_the_same_poses(tmp_path, roots):
+    from tasks.ingest import IngestScene
+
+    data, _ = roots
+    ps = poses(9, seed=4)
+    write_colmap(data / "a", ps)
+    write_middlebury(data / "b", ps)
+    tables = []
+    for name in "ab":
+        t = IngestScene(scene=name)
+        assert luigi.build([t], local_scheduler=True, log_level="WARNING")
+        tables.append(dc.read_table(t.artifact_dir / "frames.parquet", dc.FRAMES))
+    for col in (*dc.QUAT, *dc.CENTRE, "fx", "cx"):
+        assert np.allclose(
+            tables[0].column(col).to_numpy(), tables[1].column(col).to_numpy(), atol=1e-6
+        )
+    assert tables[0].column("split").to_pylist() == tables[1].column("split").to_pylist()
+
+
+def test_distortion_is_removed_on_ingest(tmp_path):
+    """A distorted image of a point grid, once undistorted, shows the points where the pinhole
+    model projects them."""
+    dist = {"k1": -0.3, "k2": 0.08, "p1": 0.001, "p2": -0.001}
+    write_transforms(tmp_path, poses(2), dist)
+    # Draw a dot at a known undistorted location, but distorted, into image 0.
+    u0, v0 = 5.5, 4.5  # near the corner, where the distortion moves pixels most
+    xn = np.array([[(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], 1.0]])
+    pd, _ = cv2.projectPoints(
+        xn, np.zeros(3), np.zeros(3), K, np.array([dist[k] for k in ("k1", "k2", "p1", "p2")])
+    )
+    img = np.zeros((H * 4, W * 4, 3), np.uint8)  # draw at 4x for sub-pixel accuracy
+    cv2.circle(img, tuple(np.round(pd[0, 0] * 4).astype(int)), 4, (255, 255, 255), -1)
+    cv2.imwrite(
+        str(tmp_path / "images/f000.png"), cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+    )
+    scene = datasets.load_scene(tmp_path)
+    f = [f for f in scene.frames if f.image_path.name == "f000.png"][0]
+    assert f.distortion is not None
+    out = datasets.load_image(f).astype(float).sum(2)
+    vv, uu = np.mgrid[:H, :W] + 0.5
+    centroid = np.array([(out * uu).sum(), (out * vv).sum()]) / out.sum()
+    err = np.linalg.norm(centroid - [u0, v0])
+    assert err < 0.3
+    raw = cv2.imread(str(f.image_path)).astype(float).sum(2)
+    raw_c = np.array([(raw * uu).sum(), (raw * vv).sum()]) / raw.sum()
+    assert np.linalg.norm(raw_c - [u0, v0]) > 3 * err  # the test would catch a no-op
+
+
+def test_scene_name_lookup(tmp_path):
+    (tmp_path / "wayspots_bears").mkdir()
+    (tmp_path / "Chess").mkdir()
+    assert datasets.resolve_scene_dir(tmp_path, "Bears").name == "wayspots_bears"
+    assert datasets.resolve_scene_dir(tmp_path, "chess").name == "Chess"
+    with pytest.raises(datasets.SceneError, match=r"no such scene.*Chess.*wayspots_bears"):
+        datasets.resolve_scene_dir(tmp_path, "fire")
+
+
+def _break(case: str, d: Path):
+    if case == "missing folder":
+        return
+    write_ace(d, poses())
+    p = sorted((d / "train" / "poses").glob("*.txt"))[1]
+    if case == "empty image":
+        sorted((d / "train/rgb").glob("*.png"))[0].write_bytes(b"")
+    elif case == "unreadable image":
+        sorted((d / "train/rgb").glob("*.png"))[0].write_bytes(b"not a png")
+    elif case == "count mismatch":
+        p.unlink()
+    elif case == "non-orthonormal":
+        T = np.loadtxt(p)
+        T[0, 0] *= 1.5
+        np.savetxt(p, T)
+    elif case == "nan":
+        T = np.loadtxt(p)
+        T[1, 3] = np.nan
+        np.savetxt(p, T)
+    elif case == "bad focal":
+        c = sorted((d / "train/calibration").glob("*.txt"))[0]
+        np.savetxt(c, geo.intrinsics_matrix(-5, 50, 20, 15))
+    elif case == "malformed pose":
+        p.write_text("1 0 0\n0 1 0\n0 0 1\n")
+
+
+@pytest.mark.parametrize(
+    "case,message",
+    [
+        ("missing folder", "no such scene"),
+        ("empty image", "empty"),
+        ("unreadable image", "cannot be decoded"),
+        ("count mismatch", "pair one to one"),
+        ("non-orthonormal", "not orthonormal"),
+        ("nan", "NaN"),
+        ("bad focal", "focal length must be positive"),
+        ("malformed pose", "has 3 rows x 3 columns, expected 4 x 4"),
+    ],
+)
+def test_bad_input_raises_and_leaves_no_artifact(roots, case, message):
+    from tasks.ingest import IngestScene
+
+    data, art = roots
+    if case != "missing folder":
+        _break(case, data / "bad")
+    t = IngestScene(scene="bad")
+    with pytest.raises(datasets.SceneError, match=message):
+        t.run() if case != "missing folder" else t.version()
+    assert not t.complete() if case != "missing folder" else True
+    done = list(art.rglob("manifest.json")) if art.exists() else []
+    assert done == []
+    leftovers = (
+        [p for p in art.rglob("*") if p.is_dir() and p.name.startswith(".tmp")]
+        if art.exists()
+        else []
+    )
+    assert leftovers == []
+
+
+def test_real_temple_ring_bbox_projects_inside_every_image():
+    scene = datasets.load_scene(shared_scene("temple_ring"))
+    assert len(scene.frames) == 47 and len(scene.split("test")) == 6
+    lo = np.array([-0.023121, -0.038009, -0.091940])
+    hi = np.array([0.078626, 0.121636, -0.017395])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
+    for f in scene.frames:
+        Xc = (corners - f.centre_3) @ f.R_world_from_cam_33
+        assert np.all(Xc[:, 2] > 0)
+        uv = Xc @ f.K_33.T
+        uv = uv[:, :2] / uv[:, 2:]
+        assert np.all((uv >= 0) & (uv < [f.width, f.height]))
+
+
+def test_real_fox_axes_meet_in_front_of_every_camera():
+    scene = datasets.load_scene(shared_scene("fox"))
+    assert len(scene.frames) == 67 and scene.frames[0].distortion is not None
+    axes = np.array([f.R_world_from_cam_33[:, 2] for f in scene.frames])
+    centres = np.array([f.centre_3 for f in scene.frames])
+    p = geo.centre_from_rays(axes, np.cross(centres, axes))
+    for f in scene.frames:
+        assert (p - f.centre_3) @ f.R_world_from_cam_33[:, 2] > 0
+
+
+def test_demo_is_deterministic_and_pixels_show_the_hit_surface(tmp_path):
+    cfg = demo.DemoConfig(width=32, height=24, frames_per_sequence=3, query_frames=2)
+    a = demo.generate(tmp_path / "a", cfg)
+    b = demo.generate(tmp_path / "b", cfg)
+    for pa in sorted(a.rglob("*.png")):
+        pb = b / pa.relative_to(a)
+        assert np.array_equal(cv2.imread(str(pa)), cv2.imread(str(pb)))
+    scene = datasets.load_scene(a)
+    assert len(scene.split("train")) == 6 and len(scene.split("test")) == 2
+    rng = np.random.default_rng(0)
+    for f in scene.frames:
+        img = datasets.load_image(f)
+        for _ in range(5):
+            u, v = rng.integers(0, 32), rng.integers(0, 24)
+            d = geo.cam_directions(np.array([[u + 0.5, v + 0.5]]), f.K_33) @ f.R_world_from_cam_33.T
+            t, surf = demo.cast(f.centre_3[None], d)
+            colour = demo.surface_colour(f.centre_3 + t[:, None] * d, surf, cfg.seed)[0]
+            if f.split == "test":
+                lc = cfg.lighting_change
+                colour = np.clip(colour * [1 - lc, 1 - lc / 2, 1 + lc / 2], 0, 1)
+            assert np.abs(img[v, u] / 255.0 - colour).max() <= 1 / 255 + 1e-9
+    # the room is textured: neighbouring surfaces differ, images are not flat
+    assert img.std() > 10

@@ -1,0 +1,108 @@
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nacr_core import geometry as geo
+
+
+def random_pose(rng):
+    q = rng.normal(size=4)
+    return geo.rotation_from_quat(q), rng.uniform(-3, 3, size=3)
+
+
+def test_quaternion_round_trip_and_known_value():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        R, _ = random_pose(rng)
+        assert np.allclose(geo.rotation_from_quat(geo.quat_from_rotation(R)), R, atol=1e-12)
+    # 90 degrees about z: q = (cos 45, 0, 0, sin 45)
+    Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    assert np.allclose(geo.quat_from_rotation(Rz), [np.sqrt(0.5), 0, 0, np.sqrt(0.5)])
+
+
+def test_plucker_rays_pass_through_pixels():
+    rng = np.random.default_rng(1)
+    R, c = random_pose(rng)
+    K = geo.intrinsics_matrix(100, 110, 32, 24)
+    uv = geo.patch_centres(64, 48, 8)
+    d, m = geo.plucker_rays(uv, K, R, c)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1)
+    # a point along each ray projects back to its pixel
+    X = c + 3.0 * d
+    Xc = (X - c) @ R  # cam_from_world
+    proj = Xc @ K.T
+    assert np.allclose(proj[:, :2] / proj[:, 2:], uv)
+    assert np.allclose(m, np.cross(c, d))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_pose_from_noiseless_rays(seed):
+    rng = np.random.default_rng(seed)
+    R, c = random_pose(rng)
+    K = geo.intrinsics_matrix(150, 150, 48, 36)
+    uv = geo.patch_centres(96, 72, 8)
+    d, m = geo.plucker_rays(uv, K, R, c)
+    cam = geo.cam_directions(uv, K)
+    w = np.ones(len(d))
+    sol = geo.solve_pose(
+        cam, d, m, w, w, scene_scale=1.0, config=geo.RansacConfig(), rng=np.random.default_rng(0)
+    )
+    assert np.abs(sol.R_world_from_cam_33 - R).max() < 1e-6
+    assert np.abs(sol.centre_3 - c).max() < 1e-6
+
+
+def test_ransac_with_forty_percent_outliers():
+    rng = np.random.default_rng(7)
+    R, c = random_pose(rng)
+    K = geo.intrinsics_matrix(300, 300, 252, 189)
+    uv = geo.patch_centres(504, 378, 14)  # 36 x 27 = 972 rays
+    assert len(uv) == 972
+    d, m = geo.plucker_rays(uv, K, R, c)
+    cam = geo.cam_directions(uv, K)
+    scale = 2.0
+    # small noise on all rays: ~0.2 deg on directions, 0.2% of scale on the centre
+    d_noisy = d + rng.normal(scale=0.003, size=d.shape)
+    d_noisy /= np.linalg.norm(d_noisy, axis=1, keepdims=True)
+    c_noisy = c + rng.normal(scale=0.004 * scale, size=(len(d), 3))
+    m_noisy = np.cross(c_noisy, d_noisy)
+    bad = rng.random(len(d)) < 0.4
+    d_rand = rng.normal(size=(bad.sum(), 3))
+    d_rand /= np.linalg.norm(d_rand, axis=1, keepdims=True)
+    d_noisy[bad] = d_rand
+    m_noisy[bad] = np.cross(rng.uniform(-5, 5, size=(bad.sum(), 3)), d_rand)
+    conf = np.ones(len(d))
+    sol = geo.solve_pose(
+        cam, d_noisy, m_noisy, conf, conf, scale, geo.RansacConfig(), np.random.default_rng(0)
+    )
+    assert geo.rotation_error_deg(sol.R_world_from_cam_33, R) < 0.1
+    assert geo.translation_error(sol.centre_3, c) < 0.01 * scale
+    # outliers are (mostly) rejected
+    assert sol.centre_inliers_N[bad].mean() < 0.1
+
+
+def test_confidence_weighting_picks_the_confident_rays():
+    # Two consistent camera hypotheses; the confident half must win even as the minority.
+    rng = np.random.default_rng(3)
+    K = geo.intrinsics_matrix(100, 100, 32, 24)
+    uv = geo.patch_centres(64, 48, 4)
+    cam = geo.cam_directions(uv, K)
+    R1, c1 = random_pose(rng)
+    R2, c2 = random_pose(rng)
+    d1, m1 = geo.plucker_rays(uv, K, R1, c1)
+    d2, m2 = geo.plucker_rays(uv, K, R2, c2)
+    first = np.arange(len(uv)) < len(uv) * 0.4
+    d = np.where(first[:, None], d1, d2)
+    m = np.where(first[:, None], m1, m2)
+    conf = np.where(first, 10.0, 0.1)
+    sol = geo.solve_pose(cam, d, m, conf, conf, 1.0, geo.RansacConfig(), rng)
+    assert geo.rotation_error_deg(sol.R_world_from_cam_33, R1) < 1e-4
+    assert geo.translation_error(sol.centre_3, c1) < 1e-6
+
+
+def test_errors_closed_form():
+    R = geo.rotation_from_axis_angle([0, 0, np.deg2rad(3.0)])
+    assert np.isclose(geo.rotation_error_deg(R, np.eye(3)), 3.0)
+    assert np.isclose(geo.translation_error([1, 2, 2], [0, 0, 0]), 3.0)
+    pts = np.array([[1, 0, 0], [-1, 0, 0], [0, 2, 0], [0, -2, 0]], float)
+    assert np.isclose(geo.scene_scale(pts), 1.5)

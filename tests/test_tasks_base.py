@@ -1,0 +1,109 @@
+"""The versioned-artifact base: atomic commit, version keys, no-op reruns."""
+
+from pathlib import Path
+
+import luigi
+import pytest
+
+from tasks.base import ArtifactTask
+
+CALLS: list[str] = []
+
+
+class Source(ArtifactTask):
+    size = luigi.IntParameter(default=3)
+    workers_hint = luigi.IntParameter(default=1, significant=False)
+
+    def requires(self):
+        return None
+
+    def build(self, out_dir: Path) -> dict:
+        CALLS.append("Source")
+        (out_dir / "data.txt").write_text("x" * self.size)
+        return {"size": self.size}
+
+
+class Derived(ArtifactTask):
+    size = luigi.IntParameter(default=3)
+    fail = luigi.BoolParameter(default=False, significant=False)
+
+    def requires(self):
+        return Source(scene=self.scene, size=self.size)
+
+    def build(self, out_dir: Path) -> dict:
+        CALLS.append("Derived")
+        (out_dir / "half.txt").write_text("partial")
+        if self.fail:
+            raise RuntimeError("boom half-way")
+        text = (self.upstream_dir("Source") / "data.txt").read_text()
+        (out_dir / "half.txt").write_text(text.upper())
+        return {}
+
+
+def run(task) -> bool:
+    return luigi.build([task], local_scheduler=True, log_level="WARNING")
+
+
+def test_failure_leaves_nothing_complete_and_rerun_succeeds(roots):
+    CALLS.clear()
+    t = Derived(scene="s", fail=True)
+    assert not run(t)
+    stage = t.stage_dir
+    assert not t.complete()
+    assert [p.name for p in stage.iterdir()] == []  # no temp dir, no version, no latest
+    luigi.task_register.Register.clear_instance_cache()
+    t2 = Derived(scene="s")
+    assert t2.version() == t.version()  # fail is operational
+    assert run(t2) and t2.complete()
+    assert (t2.artifact_dir / "half.txt").read_text() == "XXX"
+    assert (stage / "latest").resolve() == t2.artifact_dir.resolve()
+    assert CALLS == ["Source", "Derived", "Derived"]
+
+
+def test_versions_follow_significant_params_and_upstream(roots):
+    a = Source(scene="s")
+    assert Source(scene="s", workers_hint=4).version() == a.version()
+    assert Source(scene="s", size=4).version() != a.version()
+    assert Source(scene="t").version() != a.version()
+    # an upstream change re-keys the downstream stage
+    assert Derived(scene="s", size=4).version() != Derived(scene="s").version()
+
+
+def test_second_run_runs_nothing(roots):
+    CALLS.clear()
+    assert run(Derived(scene="s"))
+    luigi.task_register.Register.clear_instance_cache()
+    assert run(Derived(scene="s"))
+    assert CALLS == ["Source", "Derived"]
+
+
+def test_manifest_records_everything(roots):
+    from data_contracts import read_manifest
+
+    t = Source(scene="s", size=5)
+    assert run(t)
+    m = read_manifest(t.artifact_dir / "manifest.json")
+    assert m["figures"] == {"size": 5}
+    assert m["parameters"]["size"] == "5" and m["parameters"]["preset"] == "tiny"
+    assert m["files"]["data.txt"]["bytes"] == 5
+    assert m["duration_s"] >= 0 and m["packages"]["torch"].startswith("2.13")
+
+
+def test_corrupted_artifact_is_rebuilt(roots):
+    CALLS.clear()
+    t = Source(scene="s")
+    assert run(t)
+    (t.artifact_dir / "data.txt").write_text("tampered")
+    assert not t.complete()
+    luigi.task_register.Register.clear_instance_cache()
+    assert run(Source(scene="s"))
+    assert (t.artifact_dir / "data.txt").read_text() == "xxx"
+    assert CALLS == ["Source", "Source"]
+
+
+@pytest.mark.parametrize("name", ["NACR_PRESET"])
+def test_env_overrides_config(roots, monkeypatch, name):
+    from tasks.base import settings
+
+    monkeypatch.setenv(name, "paper")
+    assert settings()["preset"] == "paper"
