@@ -445,3 +445,94 @@ def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
         if (i + 1) % 20 == 0 or i + 1 == len(scene.frames):
             log.info("ingest %s: %d/%d images", scene.name, i + 1, len(scene.frames))
     return cols
+
+
+# ----------------------------------------------------------------------------- frames table
+@dataclass
+class FrameSet:
+    """An ingested (or rendered) frames table with its images, as arrays."""
+
+    root: Path
+    frame_ids: list[str]
+    splits: np.ndarray
+    image_paths: list[Path]
+    K_N33: np.ndarray
+    R_N33: np.ndarray
+    centres_N3: np.ndarray
+    sizes_N2: np.ndarray
+    appearance_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def select(self, split: str) -> list[int]:
+        return [i for i, s in enumerate(self.splits) if s == split]
+
+    def image(self, i: int) -> np.ndarray:
+        bgr = cv2.imread(str(self.image_paths[i]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SceneError(f"{self.image_paths[i]}: image cannot be decoded")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def frame_set(table, root: Path) -> FrameSet:
+    """FrameSet from a validated frames table whose image paths are relative to `root`."""
+    col = lambda n: table.column(n).to_numpy(zero_copy_only=False)  # noqa: E731
+    q = np.stack([col(k) for k in ("qw", "qx", "qy", "qz")], 1)
+    fx, fy, cx, cy = (col(k) for k in ("fx", "fy", "cx", "cy"))
+    K = np.zeros((len(q), 3, 3))
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = fx, fy, cx, cy, 1
+    app = np.array([-1 if a is None else a for a in table.column("appearance_id").to_pylist()])
+    return FrameSet(
+        Path(root),
+        table.column("frame_id").to_pylist(),
+        col("split"),
+        [Path(root) / p for p in table.column("image_path").to_pylist()],
+        K,
+        geo.rotation_from_quat(q),
+        np.stack([col(k) for k in ("tx", "ty", "tz")], 1),
+        np.stack([col("width"), col("height")], 1),
+        app,
+    )
+
+
+def frames_columns(
+    frame_ids,
+    splits,
+    image_paths,
+    K_N33,
+    R_N33,
+    centres_N3,
+    sizes_N2,
+    appearance_ids=None,
+    appearance_codes=None,
+) -> dict:
+    """Columns of a frames table from arrays (inverse of frame_set)."""
+    n = len(frame_ids)
+    q = geo.quat_from_rotation(np.asarray(R_N33)).reshape(n, 4)
+    c = np.asarray(centres_N3).reshape(n, 3)
+    K = np.asarray(K_N33).reshape(n, 3, 3)
+    return {
+        "frame_id": list(frame_ids),
+        "split": list(splits),
+        "image_path": list(image_paths),
+        "width": [int(s[0]) for s in sizes_N2],
+        "height": [int(s[1]) for s in sizes_N2],
+        "fx": K[:, 0, 0],
+        "fy": K[:, 1, 1],
+        "cx": K[:, 0, 2],
+        "cy": K[:, 1, 2],
+        "qw": q[:, 0],
+        "qx": q[:, 1],
+        "qy": q[:, 2],
+        "qz": q[:, 3],
+        "tx": c[:, 0],
+        "ty": c[:, 1],
+        "tz": c[:, 2],
+        "appearance_id": list(appearance_ids) if appearance_ids is not None else [None] * n,
+        "appearance_code": (
+            [None if a is None else list(map(float, a)) for a in appearance_codes]
+            if appearance_codes is not None
+            else [None] * n
+        ),
+    }

@@ -1,9 +1,82 @@
 """Entry points for `luigi --module pipeline <Task> --scene <name>`.
 
-MapScene builds a scene's map (ingest up to Stage-2 training); the stage tasks are re-exported
-so that any one of them can be run or inspected on its own.
+- MapScene: a scene's map (ingest, NeRF, views, references, Stage 1, Stage 2).
+- LocalizeScene: MapScene + localization of the scene's queries (CRR, then NPR refinement).
+- EvaluateScene: LocalizeScene + errors, metrics.json and report.html.
+- RemapScenes: MapScene (+ EvaluateScene where a scene has queries) for every scene under the
+  data root: the cron entry.
+Every stage task is re-exported so that it can be run or inspected on its own.
 """
 
-from tasks.ingest import IngestScene
+from __future__ import annotations
 
-__all__ = ["IngestScene"]
+from pathlib import Path
+
+import luigi
+
+from tasks.base import settings
+from tasks.ingest import IngestScene
+from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses
+from tasks.nerf import FilterViews, FitNerf, RenderViews
+from tasks.regressor import SelectReferenceViews, TrainStage1, TrainStage2, _RegressorStage
+
+__all__ = [
+    "IngestScene",
+    "FitNerf",
+    "RenderViews",
+    "FilterViews",
+    "SelectReferenceViews",
+    "TrainStage1",
+    "TrainStage2",
+    "LocalizeQueries",
+    "RefinePoses",
+    "EvaluateScene",
+    "MapScene",
+    "LocalizeScene",
+    "RemapScenes",
+]
+
+
+class MapScene(_RegressorStage, luigi.WrapperTask):
+    """The map of a scene: everything up to Stage-2 training."""
+
+    STAGE = "stage2"
+
+    def requires(self):
+        return self.clone(TrainStage2)
+
+    def complete(self):
+        return luigi.WrapperTask.complete(self)
+
+    def run(self):
+        pass
+
+
+class LocalizeScene(_RegressorStage, luigi.WrapperTask):
+    """Map + refined poses of the scene's queries."""
+
+    STAGE = "stage2"
+
+    def requires(self):
+        return self.clone(RefinePoses)
+
+    def complete(self):
+        return luigi.WrapperTask.complete(self)
+
+    def run(self):
+        pass
+
+
+class RemapScenes(luigi.WrapperTask):
+    """MapScene and EvaluateScene for every scene folder under the data root (cron entry)."""
+
+    preset = luigi.Parameter(default="")
+
+    def requires(self):
+        root = Path(settings()["data_root"])
+        scenes = (
+            sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+            if root.is_dir()
+            else []
+        )
+        return [EvaluateScene(scene=s, preset=self.preset) for s in scenes]

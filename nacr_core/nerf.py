@@ -1,0 +1,580 @@
+"""A Nerfacto-class scene NeRF in pure PyTorch (CPU and CUDA alike).
+
+Components: multiresolution hash-grid encoding (gather with a hand-written index_add_ backward,
+which is several times faster on CPU than autograd's embedding backward), small density and
+colour MLPs, spherical-harmonics direction encoding, per-image appearance embeddings, scene
+contraction for unbounded scenes, two proposal networks with resampling, and the interlevel and
+distortion losses. The scene normalisation (world -> unit box) is stored with the model: callers
+pass and receive world-frame rays and depths only.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import geometry as geo
+
+log = logging.getLogger("nacr")
+
+
+@dataclass(frozen=True)
+class NerfConfig:
+    levels: int = 8
+    """Hash-grid levels of the radiance field."""
+    features_per_level: int = 2
+    """Features stored per hash-table entry."""
+    log2_table_size: int = 14
+    """log2 of the entries per level's hash table."""
+    base_resolution: int = 16
+    """Coarsest grid resolution (cells per unit of the contracted [0, 1] cube)."""
+    max_resolution: int = 512
+    """Finest grid resolution."""
+    hidden: int = 64
+    """Width of the density and colour MLPs."""
+    geo_features: int = 15
+    """Geometry features passed from the density MLP to the colour MLP."""
+    appearance_dim: int = 16
+    """Per-image appearance embedding size."""
+    proposal_levels: int = 4
+    """Hash-grid levels of each proposal network."""
+    proposal_log2_table_size: int = 12
+    """log2 table size of each proposal network."""
+    proposal_max_resolution: tuple[int, int] = (128, 256)
+    """Finest resolution of the two proposal networks."""
+    proposal_samples: tuple[int, int] = (32, 16)
+    """Samples per ray for the first and the second proposal network."""
+    nerf_samples: int = 24
+    """Samples per ray for the radiance field."""
+    near: float = 0.05
+    """Near plane in normalised scene units."""
+    far: float = 200.0
+    """Far plane in normalised scene units (contraction makes far space finite)."""
+    camera_radius: float = 0.5
+    """Normalisation: camera centres are scaled to lie within this radius of the origin."""
+    steps: int = 2000
+    """Optimisation steps."""
+    rays_per_batch: int = 1024
+    """Rays per step."""
+    lr: float = 1e-2
+    """Adam learning rate (decayed exponentially to lr / 10 over the run)."""
+    interlevel_weight: float = 1.0
+    """Weight of the proposal interlevel loss."""
+    distortion_weight: float = 0.002
+    """Weight of the distortion loss."""
+    chunk: int = 4096
+    """Rays per chunk when rendering images (bounds memory)."""
+    log_every: int = 100
+    """Steps between progress lines / log rows."""
+    eval_rays: int = 4096
+    """Held-out rays rendered for the PSNR figure in the log."""
+
+
+# ----------------------------------------------------------------------------- hash grid
+class _Gather(torch.autograd.Function):
+    """table[idx] with a scatter-add backward (autograd's embedding backward is slow on CPU)."""
+
+    @staticmethod
+    def forward(ctx, table, idx):
+        ctx.save_for_backward(idx)
+        ctx.rows = table.shape[0]
+        return table[idx]
+
+    @staticmethod
+    def backward(ctx, grad):
+        (idx,) = ctx.saved_tensors
+        g = torch.zeros(ctx.rows, grad.shape[-1], dtype=grad.dtype, device=grad.device)
+        g.index_add_(0, idx.reshape(-1).long(), grad.reshape(-1, grad.shape[-1]))
+        return g, None
+
+
+PRIMES = (1, 2654435761, 805459861)
+
+
+class HashEncoding(nn.Module):
+    """Multiresolution hash encoding of points in [0, 1]^3 (Müller et al. 2022).
+
+    Indices are formed per axis and combined by broadcasting (2 values per axis instead of 8
+    corners x 3 axes), hashed levels use a power-of-two table and a bit mask: this keeps the
+    integer work small, which dominates a pure-PyTorch CPU implementation.
+    """
+
+    def __init__(self, levels: int, features: int, log2_table: int, base_res: int, max_res: int):
+        super().__init__()
+        growth = math.exp((math.log(max_res) - math.log(base_res)) / max(levels - 1, 1))
+        res = [int(math.floor(base_res * growth**lvl)) for lvl in range(levels)]
+        size = 2**log2_table
+        dense = [(r + 1) ** 3 <= size for r in res]
+        sizes = [(r + 1) ** 3 if dn else size for r, dn in zip(res, dense)]
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        self.mask = size - 1
+        for name, sel in (("d", dense), ("h", [not x for x in dense])):
+            r = torch.tensor([x for x, k in zip(res, sel) if k], dtype=torch.int64)
+            off = torch.tensor([x for x, k in zip(offsets, sel) if k], dtype=torch.int64)
+            self.register_buffer(f"res_{name}", r, persistent=False)
+            self.register_buffer(f"off_{name}", off, persistent=False)
+        self.table = nn.Parameter(torch.empty(int(sum(sizes)), features).uniform_(-1e-4, 1e-4))
+        self.out_dim = levels * features
+
+    @staticmethod
+    def _axes(x_N3, res_L):
+        """Per-axis corner coordinates (N, L, 3, 2) and trilinear weights (N, L, 3, 2)."""
+        scaled = x_N3[:, None, :] * res_L[None, :, None].to(x_N3.dtype)
+        base = torch.minimum(torch.floor(scaled).clamp_min(0), (res_L - 1)[None, :, None])
+        frac = scaled - base  # differentiable in x
+        base = base.long()
+        pos = torch.stack([base, base + 1], -1)
+        w = torch.stack([1 - frac, frac], -1)
+        return pos, w
+
+    @staticmethod
+    def _corners(a):
+        """(N, L, 3, 2) per-axis terms -> (N, L, 8) by broadcasting over the 2x2x2 corners."""
+        return a[:, :, 0, :, None, None], a[:, :, 1, None, :, None], a[:, :, 2, None, None, :]
+
+    def _level_group(self, x_N3, res_L, off_L, dense: bool):
+        pos, w = self._axes(x_N3, res_L)
+        if dense:
+            r1 = (res_L + 1)[None, :, None]
+            scaled = pos * torch.stack([r1 * r1, r1, torch.ones_like(r1)], 2)
+            px, py, pz = self._corners(scaled)
+            idx = (px + py + pz).int()
+        else:
+            primes = torch.tensor(PRIMES, device=pos.device)[None, None, :, None]
+            # (a ^ b ^ c) & m == (a & m) ^ (b & m) ^ (c & m): mask per axis, XOR in int32.
+            px, py, pz = self._corners(((pos * primes) & self.mask).int())
+            idx = px ^ py ^ pz
+        n, nl = x_N3.shape[0], len(res_L)
+        idx = (idx + off_L.to(idx.dtype)[None, :, None, None, None]).reshape(n * nl, 8)
+        wx, wy, wz = self._corners(w)
+        weights = (wx * wy * wz).reshape(n * nl, 1, 8)
+        feats = _Gather.apply(self.table, idx)  # (N L, 8, F)
+        return torch.bmm(weights, feats).reshape(n, nl, -1)
+
+    def forward(self, x_N3: torch.Tensor) -> torch.Tensor:
+        parts = []
+        if len(self.res_d):
+            parts.append(self._level_group(x_N3, self.res_d, self.off_d, True))
+        if len(self.res_h):
+            parts.append(self._level_group(x_N3, self.res_h, self.off_h, False))
+        return torch.cat(parts, 1).reshape(x_N3.shape[0], -1)
+
+
+def contract(x_N3: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360 contraction: identity inside the unit ball, into the radius-2 ball outside."""
+    norm = x_N3.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return torch.where(norm <= 1, x_N3, (2 - 1 / norm) * x_N3 / norm)
+
+
+def sh_encoding(d_N3: torch.Tensor) -> torch.Tensor:
+    """Real spherical harmonics up to degree 3 (16 values) of unit directions."""
+    x, y, z = d_N3.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    return torch.stack(
+        [
+            torch.full_like(x, 0.28209479177387814),
+            -0.48860251190291987 * y,
+            0.48860251190291987 * z,
+            -0.48860251190291987 * x,
+            1.0925484305920792 * x * y,
+            -1.0925484305920792 * y * z,
+            0.31539156525252005 * (2 * zz - xx - yy),
+            -1.0925484305920792 * x * z,
+            0.5462742152960396 * (xx - yy),
+            -0.5900435899266435 * y * (3 * xx - yy),
+            2.890611442640554 * x * y * z,
+            -0.4570457994644658 * y * (4 * zz - xx - yy),
+            0.3731763325901154 * z * (2 * zz - 3 * xx - 3 * yy),
+            -0.4570457994644658 * x * (4 * zz - xx - yy),
+            1.445305721320277 * z * (xx - yy),
+            -0.5900435899266435 * x * (xx - 3 * yy),
+        ],
+        dim=-1,
+    )
+
+
+def _mlp(i: int, h: int, o: int, layers: int = 1) -> nn.Sequential:
+    mods: list[nn.Module] = [nn.Linear(i, h), nn.ReLU()]
+    for _ in range(layers - 1):
+        mods += [nn.Linear(h, h), nn.ReLU()]
+    mods.append(nn.Linear(h, o))
+    return nn.Sequential(*mods)
+
+
+def _to_unit_cube(x_N3: torch.Tensor) -> torch.Tensor:
+    return (contract(x_N3) + 2) / 4
+
+
+class ProposalNet(nn.Module):
+    """Density-only hash grid + tiny MLP guiding where the field samples."""
+
+    def __init__(self, levels, log2_table, max_res):
+        super().__init__()
+        self.enc = HashEncoding(levels, 2, log2_table, 16, max_res)
+        self.mlp = _mlp(self.enc.out_dim, 16, 1)
+
+    def forward(self, x_N3):
+        return F.softplus(self.mlp(self.enc(_to_unit_cube(x_N3)))[..., 0] - 1.0)
+
+
+# ----------------------------------------------------------------------------- sampling
+def spacing_to_t(s: torch.Tensor) -> torch.Tensor:
+    """Nerfacto-like spacing: uniform for t < 1, linear in disparity beyond."""
+    return torch.where(s < 0.5, 2 * s, 1 / (2 - 2 * s).clamp_min(1e-6))
+
+
+def t_to_spacing(t: torch.Tensor) -> torch.Tensor:
+    return torch.where(t < 1, t / 2, 1 - 1 / (2 * t))
+
+
+def sample_pdf(
+    bins_RS1: torch.Tensor,
+    weights_RS: torch.Tensor,
+    n: int,
+    jitter: bool,
+    gen: torch.Generator | None,
+) -> torch.Tensor:
+    """Resample `n` bin edges from a piecewise-constant pdf over bins (inverse CDF)."""
+    w = weights_RS + 1e-5
+    pdf = w / w.sum(-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[..., :1]), pdf.cumsum(-1).clamp_max(1)], -1)
+    R = cdf.shape[0]
+    if jitter:
+        u = (
+            torch.arange(n + 1, device=cdf.device, dtype=cdf.dtype)
+            + torch.rand(R, n + 1, generator=gen, device=cdf.device, dtype=cdf.dtype)
+        ) / (n + 1)
+    else:
+        u = torch.linspace(0, 1, n + 1, device=cdf.device, dtype=cdf.dtype).expand(R, n + 1)
+    u = u.contiguous()
+    idx = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[-1] - 1)
+    c0, c1 = cdf.gather(-1, idx - 1), cdf.gather(-1, idx)
+    b0, b1 = bins_RS1.gather(-1, idx - 1), bins_RS1.gather(-1, idx)
+    frac = ((u - c0) / (c1 - c0).clamp_min(1e-9)).clamp(0, 1)
+    return (b0 + frac * (b1 - b0)).detach()
+
+
+def volume_weights(density_RS: torch.Tensor, t_RS1: torch.Tensor) -> torch.Tensor:
+    delta = t_RS1[..., 1:] - t_RS1[..., :-1]
+    alpha = 1 - torch.exp(-density_RS * delta)
+    trans = torch.exp(
+        -torch.cat([torch.zeros_like(delta[..., :1]), (density_RS * delta)[..., :-1]], -1).cumsum(
+            -1
+        )
+    )
+    return alpha * trans
+
+
+def interlevel_loss(s_nerf, w_nerf, s_prop_list, w_prop_list) -> torch.Tensor:
+    """Proposal weights must bound the field's weights from above (mip-NeRF 360)."""
+    w = w_nerf.detach()
+    loss = 0.0
+    for s_p, w_p in zip(s_prop_list, w_prop_list):
+        cw = torch.cat([torch.zeros_like(w_p[..., :1]), w_p.cumsum(-1)], -1)
+        lo = torch.searchsorted(s_p.contiguous(), s_nerf[..., :-1].contiguous(), right=True) - 1
+        hi = torch.searchsorted(s_p.contiguous(), s_nerf[..., 1:].contiguous(), right=False)
+        lo = lo.clamp(0, cw.shape[-1] - 1)
+        hi = hi.clamp(0, cw.shape[-1] - 1)
+        outer = cw.gather(-1, hi) - cw.gather(-1, lo)
+        loss = loss + (F.relu(w - outer) ** 2 / (w + 1e-7)).sum(-1).mean()
+    return loss
+
+
+def distortion_loss(s_RS1: torch.Tensor, w_RS: torch.Tensor) -> torch.Tensor:
+    mid = (s_RS1[..., 1:] + s_RS1[..., :-1]) / 2
+    interval = s_RS1[..., 1:] - s_RS1[..., :-1]
+    cross = (
+        w_RS[..., :, None] * w_RS[..., None, :] * (mid[..., :, None] - mid[..., None, :]).abs()
+    ).sum((-1, -2))
+    return (cross + (w_RS**2 * interval).sum(-1) / 3).mean()
+
+
+# ----------------------------------------------------------------------------- model
+class SceneNerf(nn.Module):
+    def __init__(self, config: NerfConfig, num_images: int, centre_3=(0, 0, 0), scale=1.0):
+        super().__init__()
+        c = config
+        self.config = c
+        self.register_buffer("centre", torch.tensor(centre_3, dtype=torch.float32))
+        self.register_buffer("scale", torch.tensor(float(scale)))
+        self.enc = HashEncoding(
+            c.levels, c.features_per_level, c.log2_table_size, c.base_resolution, c.max_resolution
+        )
+        self.density_mlp = _mlp(self.enc.out_dim, c.hidden, 1 + c.geo_features)
+        self.colour_mlp = _mlp(c.geo_features + 16 + c.appearance_dim, c.hidden, 3, layers=2)
+        self.appearance = nn.Embedding(max(num_images, 1), c.appearance_dim)
+        nn.init.normal_(self.appearance.weight, std=0.01)
+        self.proposals = nn.ModuleList(
+            [
+                ProposalNet(c.proposal_levels, c.proposal_log2_table_size, r)
+                for r in c.proposal_max_resolution
+            ]
+        )
+
+    # -- appearance
+    def appearance_codes(self, appearance, n: int) -> torch.Tensor:
+        """None: the mean embedding; int or (n,) long tensor: those images'; float: codes."""
+        emb = self.appearance.weight
+        if appearance is None:
+            return emb.mean(0).expand(n, -1)
+        if isinstance(appearance, int):
+            return emb[appearance].expand(n, -1)
+        appearance = torch.as_tensor(appearance, device=emb.device)
+        if appearance.dtype in (torch.int32, torch.int64):
+            return self.appearance(appearance.expand(n) if appearance.dim() == 0 else appearance)
+        code = appearance.to(emb.dtype)
+        return code.expand(n, -1) if code.dim() == 1 else code
+
+    # -- fields
+    def field(self, x_N3, d_N3, app_NA):
+        h = self.density_mlp(self.enc(_to_unit_cube(x_N3)))
+        density = F.softplus(h[..., 0] - 1.0)
+        rgb = torch.sigmoid(self.colour_mlp(torch.cat([h[..., 1:], sh_encoding(d_N3), app_NA], -1)))
+        return density, rgb
+
+    def sample(self, o_R3, d_R3, jitter: bool, gen=None):
+        """Proposal sampling in normalised space. Returns field bins t (R, S+1) and extras."""
+        c = self.config
+        R = o_R3.shape[0]
+        s0, s1 = t_to_spacing(torch.tensor(c.near)), t_to_spacing(torch.tensor(c.far))
+        u = torch.linspace(
+            0, 1, c.proposal_samples[0] + 1, device=o_R3.device, dtype=o_R3.dtype
+        ).expand(R, -1)
+        if jitter:
+            u = (
+                u
+                + (torch.rand(R, 1, generator=gen, device=o_R3.device, dtype=o_R3.dtype) - 0.5)
+                / c.proposal_samples[0]
+            )
+            u = u.clamp(0, 1)
+        s = s0 + (s1 - s0) * u
+        s_props, w_props = [], []
+        n_next = list(c.proposal_samples[1:]) + [c.nerf_samples]
+        for net, n in zip(self.proposals, n_next):
+            t = spacing_to_t(s)
+            mid = ((t[..., 1:] + t[..., :-1]) / 2).detach()
+            x = o_R3[:, None] + mid[..., None] * d_R3[:, None]
+            dens = net(x.reshape(-1, 3)).reshape(R, -1)
+            w = volume_weights(dens, t)
+            s_props.append(s)
+            w_props.append(w)
+            s = sample_pdf(s, w.detach(), n, jitter, gen)
+        return spacing_to_t(s), s, s_props, w_props
+
+    def render_normalised(self, o_R3, d_R3, app_RA, t_RS1=None, jitter=False, gen=None):
+        extras = {}
+        if t_RS1 is None:
+            t_RS1, s, s_props, w_props = self.sample(o_R3.detach(), d_R3.detach(), jitter, gen)
+            extras = {"s": s, "s_props": s_props, "w_props": w_props}
+        R, S = t_RS1.shape[0], t_RS1.shape[1] - 1
+        mid = (t_RS1[..., 1:] + t_RS1[..., :-1]) / 2
+        x = o_R3[:, None] + mid[..., None] * d_R3[:, None]
+        dirs = d_R3[:, None].expand(R, S, 3)
+        dens, rgb = self.field(
+            x.reshape(-1, 3),
+            dirs.reshape(-1, 3),
+            app_RA[:, None].expand(R, S, -1).reshape(R * S, -1),
+        )
+        w = volume_weights(dens.reshape(R, S), t_RS1)
+        acc = w.sum(-1)
+        out = {
+            "rgb": (w[..., None] * rgb.reshape(R, S, 3)).sum(1),
+            "acc": acc,
+            "depth": (w * mid).sum(-1) / acc.clamp_min(1e-6),
+            "weights": w,
+            "t": t_RS1,
+        }
+        return {**out, **extras}
+
+    def render(self, rays_o_R3, rays_d_R3, appearance=None, t_RS1=None):
+        """World rays -> (rgb_R3, depth_R, accumulation_R); differentiable in o and d.
+
+        Directions need not be unit: they are normalised, and depth is the world distance along
+        the unit direction. `t_RS1` fixes the (normalised) sample bins instead of proposal
+        sampling (used to check gradients against finite differences).
+        """
+        d = rays_d_R3 / rays_d_R3.norm(dim=-1, keepdim=True)
+        o = (rays_o_R3 - self.centre.to(rays_o_R3.dtype)) * self.scale.to(rays_o_R3.dtype)
+        app = self.appearance_codes(appearance, o.shape[0])
+        out = self.render_normalised(o, d, app.to(o.dtype), t_RS1)
+        return out["rgb"], out["depth"] / self.scale.to(o.dtype), out["acc"]
+
+    @torch.no_grad()
+    def render_chunked(self, rays_o_R3, rays_d_R3, appearance=None):
+        rgbs, depths, accs = [], [], []
+        app = self.appearance_codes(appearance, rays_o_R3.shape[0])
+        for i in range(0, rays_o_R3.shape[0], self.config.chunk):
+            sl = slice(i, i + self.config.chunk)
+            r, dp, a = self.render(rays_o_R3[sl], rays_d_R3[sl], app[sl])
+            rgbs.append(r)
+            depths.append(dp)
+            accs.append(a)
+        return torch.cat(rgbs), torch.cat(depths), torch.cat(accs)
+
+    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None):
+        """RGB (H, W, 3) in [0, 1], depth (H, W) along each pixel's unit ray and accumulated
+        opacity (H, W), as numpy arrays."""
+        o, d = pixel_rays(K_33, R_wfc_33, centre_3, width, height)
+        dev = self.centre.device
+        rgb, depth, acc = self.render_chunked(
+            torch.as_tensor(o, dtype=torch.float32, device=dev),
+            torch.as_tensor(d, dtype=torch.float32, device=dev),
+            appearance,
+        )
+        return (
+            rgb.reshape(height, width, 3).cpu().numpy(),
+            depth.reshape(height, width).cpu().numpy(),
+            acc.reshape(height, width).cpu().numpy(),
+        )
+
+    # -- persistence
+    def save(self, path) -> None:
+        torch.save(
+            {
+                "config": asdict(self.config),
+                "num_images": self.appearance.num_embeddings,
+                "state": self.state_dict(),
+            },
+            path,
+        )
+
+    @classmethod
+    def load(cls, path, device="cpu") -> SceneNerf:
+        blob = torch.load(path, map_location=device, weights_only=True)
+        cfg = blob["config"]
+        cfg = NerfConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        model = cls(cfg, blob["num_images"])
+        model.load_state_dict(blob["state"])
+        return model.to(device).eval()
+
+
+def pixel_rays(K_33, R_wfc_33, centre_3, width, height):
+    """World origins and unit directions through every pixel centre (row-major)."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    d = geo.cam_directions(uv, K_33) @ np.asarray(R_wfc_33).T
+    return np.broadcast_to(np.asarray(centre_3, float), d.shape).copy(), d
+
+
+def normalisation(centres_N3: np.ndarray, camera_radius: float) -> tuple[np.ndarray, float]:
+    centre = centres_N3.mean(0)
+    radius = np.linalg.norm(centres_N3 - centre, axis=1).max()
+    return centre, camera_radius / max(radius, 1e-6)
+
+
+# ----------------------------------------------------------------------------- fitting
+@dataclass
+class TrainingViews:
+    """Images with their cameras, as the fitting loop consumes them."""
+
+    images: list[np.ndarray]
+    """RGB uint8 (H, W, 3) per view."""
+    K: list[np.ndarray]
+    R_world_from_cam: list[np.ndarray]
+    centres: list[np.ndarray]
+    appearance_ids: list[int] = field(default_factory=list)
+
+    def rays(self):
+        os_, ds, cs, ids = [], [], [], []
+        for i, img in enumerate(self.images):
+            h, w = img.shape[:2]
+            o, d = pixel_rays(self.K[i], self.R_world_from_cam[i], self.centres[i], w, h)
+            os_.append(o)
+            ds.append(d)
+            cs.append(img.reshape(-1, 3).astype(np.float32) / 255.0)
+            ids.append(np.full(len(o), self.appearance_ids[i] if self.appearance_ids else i))
+        return (np.concatenate(os_), np.concatenate(ds), np.concatenate(cs), np.concatenate(ids))
+
+
+def psnr(a, b) -> float:
+    mse = float(((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2).mean())
+    return float(-10 * np.log10(max(mse, 1e-10)))
+
+
+def fit(
+    train: TrainingViews,
+    config: NerfConfig,
+    device: str = "cpu",
+    seed: int = 0,
+    held_out: TrainingViews | None = None,
+    progress=None,
+) -> tuple[SceneNerf, list[dict]]:
+    """Fit a SceneNerf to the training views. Returns the model and log rows
+    (step, seconds, metric, value)."""
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    torch.manual_seed(seed)
+    centre, scale = normalisation(np.array(train.centres), config.camera_radius)
+    model = SceneNerf(config, len(train.images), centre, scale).to(device)
+    o, d, rgb, ids = (torch.as_tensor(a) for a in train.rays())
+    o, d, rgb = o.float(), d.float(), rgb.float()
+    ids = ids.long()
+    o_n = (o - torch.as_tensor(centre).float()) * scale
+    eval_batch = None
+    if held_out is not None and held_out.images:
+        ho, hd, hc, _ = (torch.as_tensor(a) for a in held_out.rays())
+        pick = torch.randperm(len(ho), generator=gen)[: config.eval_rays]
+        eval_batch = (ho[pick].float().to(device), hd[pick].float().to(device), hc[pick].numpy())
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, eps=1e-15)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=0.1 ** (1 / max(config.steps, 1)))
+    rows, t0 = [], time.time()
+    n = len(o)
+    for step in range(1, config.steps + 1):
+        pick = torch.randint(0, n, (config.rays_per_batch,), generator=gen)
+        bo, bd = o_n[pick].to(device), d[pick].to(device)
+        target = rgb[pick].to(device)
+        out = model.render_normalised(
+            bo,
+            bd,
+            model.appearance(ids[pick].to(device)),
+            jitter=True,
+            gen=gen if device == "cpu" else None,
+        )
+        loss_rgb = F.mse_loss(out["rgb"], target)
+        s = out["s"]
+        loss = (
+            loss_rgb
+            + config.interlevel_weight
+            * interlevel_loss(s, out["weights"], out["s_props"], out["w_props"])
+            + config.distortion_weight * distortion_loss(s, out["weights"])
+        )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % config.log_every == 0 or step == config.steps:
+            el = time.time() - t0
+            rows += [
+                dict(step=step, seconds=el, metric="loss", value=float(loss)),
+                dict(
+                    step=step,
+                    seconds=el,
+                    metric="train_psnr",
+                    value=float(-10 * torch.log10(loss_rgb.detach())),
+                ),
+            ]
+            msg = (
+                f"nerf step {step}/{config.steps} loss {float(loss):.4f} "
+                f"train PSNR {rows[-1]['value']:.2f}"
+            )
+            if eval_batch is not None:
+                model.eval()
+                pr, _, _ = model.render_chunked(eval_batch[0], eval_batch[1])
+                model.train()
+                rows.append(
+                    dict(
+                        step=step,
+                        seconds=el,
+                        metric="heldout_psnr",
+                        value=psnr(pr.cpu().numpy(), eval_batch[2]),
+                    )
+                )
+                msg += f" held-out PSNR {rows[-1]['value']:.2f}"
+            (progress or log.info)(f"{msg} ({el:.0f} s)")
+    return model.eval(), rows

@@ -1,0 +1,105 @@
+"""Novel views for augmentation: perturbed mapping poses, perturbed appearance, BRISQUE filter.
+
+The paper's rule: Delta_t and Delta_r are the largest translation and rotation variations over
+the mapping poses; a novel pose is a random mapping pose perturbed by delta_t in (0, Delta_t)
+and delta_r in (0, Delta_r). Here both are magnitudes: Delta_t = translation_scale x the largest
+per-axis extent of the mapping centres, Delta_r = rotation_scale x the largest angle of a mapping
+rotation from their mean; delta_t is a random direction with length U(0, Delta_t), delta_r a
+random axis with angle U(0, Delta_r), applied in the camera frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import geometry as geo
+from .quality import QualityConfig
+
+log = logging.getLogger("nacr")
+
+
+@dataclass(frozen=True)
+class NovelViewConfig:
+    synthetic_proportion: float = 0.5
+    """Number of novel views as a fraction of the mapping frames (paper sweeps 0-1)."""
+    translation_scale: float = 0.1
+    """Delta_t as a fraction of the largest per-axis extent of the mapping centres."""
+    rotation_scale: float = 0.25
+    """Delta_r as a fraction of the largest rotation of a mapping view from the mean."""
+    appearance_range: tuple[float, float] = (-0.5, 1.5)
+    """lambda range for codes e_i + lambda (e_j - e_i): interpolation and extrapolation."""
+
+
+@dataclass(frozen=True)
+class PerturbationBounds:
+    delta_t: float
+    """Largest centre displacement, scene units."""
+    delta_r_deg: float
+    """Largest rotation, degrees."""
+
+
+def bounds(
+    R_N33: np.ndarray, centres_N3: np.ndarray, config: NovelViewConfig
+) -> PerturbationBounds:
+    extent = (centres_N3.max(0) - centres_N3.min(0)).max()
+    mean_R = geo.nearest_rotation(R_N33.sum(0))
+    angles = [geo.rotation_error_deg(R, mean_R) for R in R_N33]
+    return PerturbationBounds(
+        float(config.translation_scale * extent), float(config.rotation_scale * max(angles))
+    )
+
+
+def sample_pose(rng: np.random.Generator, R_N33, centres_N3, b: PerturbationBounds):
+    """(source index, R_world_from_cam, centre) of one perturbed mapping pose."""
+    i = int(rng.integers(len(R_N33)))
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    ang = np.deg2rad(rng.uniform(0, b.delta_r_deg))
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    R = R_N33[i] @ geo.rotation_from_axis_angle(axis * ang)
+    c = centres_N3[i] + direction * rng.uniform(0, b.delta_t)
+    return i, R, c
+
+
+def sample_appearance(
+    rng: np.random.Generator, embeddings_NA: np.ndarray, config: NovelViewConfig
+) -> np.ndarray:
+    i, j = rng.integers(len(embeddings_NA), size=2)
+    lam = rng.uniform(*config.appearance_range)
+    return embeddings_NA[i] + lam * (embeddings_NA[j] - embeddings_NA[i])
+
+
+def render_candidates(
+    model,
+    K_N33,
+    R_N33,
+    centres_N3,
+    sizes_N2,
+    count: int,
+    config: NovelViewConfig,
+    rng: np.random.Generator,
+):
+    """Yield (source index, K, R, centre, appearance code, rgb uint8) for `count` new views."""
+    b = bounds(R_N33, centres_N3, config)
+    emb = model.appearance.weight.detach().cpu().numpy()
+    for _ in range(count):
+        i, R, c = sample_pose(rng, R_N33, centres_N3, b)
+        code = sample_appearance(rng, emb, config)
+        w, h = (int(x) for x in sizes_N2[i])
+        rgb, _, _ = model.render_image(
+            K_N33[i], R, c, w, h, torch.as_tensor(code, dtype=torch.float32)
+        )
+        yield i, K_N33[i], R, c, code, (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+
+
+def effective_threshold(config: QualityConfig, real_scores: list[float]) -> float:
+    """The paper's threshold, raised to the real images' own 90th percentile when
+    `adapt_to_real` (a scene whose real photos score above 50 would otherwise keep nothing)."""
+    if config.adapt_to_real and real_scores:
+        return float(max(config.threshold, np.quantile(real_scores, 0.9)))
+    return config.threshold

@@ -1,0 +1,127 @@
+"""NPR refinement: render RGB + depth with the scene NeRF at the estimate, match the query to
+the render (SIFT + ratio test), lift the render's keypoints to 3D with the rendered depth, and
+solve PnP with pycolmap's LO-RANSAC + refinement; iterate while the inlier count grows."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    iterations: int = 3
+    """Render-match-PnP rounds at most."""
+    ratio: float = 0.8
+    """Lowe ratio-test threshold."""
+    min_inliers: int = 12
+    """Fewer PnP inliers than this keeps the previous pose."""
+    max_error_px: float = 4.0
+    """RANSAC reprojection threshold in pixels."""
+    min_accumulation: float = 0.9
+    """Rendered opacity below which a keypoint's depth is not trusted."""
+
+
+@dataclass
+class Refinement:
+    R_world_from_cam_33: np.ndarray
+    centre_3: np.ndarray
+    refined: bool
+    inliers: int
+    matches: int
+    seconds: float
+    note: str | None = None
+
+
+_SIFT = None
+
+
+def _sift():
+    global _SIFT
+    if _SIFT is None:
+        _SIFT = cv2.SIFT_create()
+    return _SIFT
+
+
+def match(query_rgb: np.ndarray, render_rgb: np.ndarray, ratio: float):
+    """(query uv_N2, render uv_N2) of ratio-test SIFT matches."""
+    g1 = cv2.cvtColor(query_rgb, cv2.COLOR_RGB2GRAY)
+    g2 = cv2.cvtColor(render_rgb, cv2.COLOR_RGB2GRAY)
+    k1, d1 = _sift().detectAndCompute(g1, None)
+    k2, d2 = _sift().detectAndCompute(g2, None)
+    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+    # OpenCV keypoints use pixel centres at integer coordinates; ours are at +0.5.
+    q = np.array([k1[m.queryIdx].pt for m in good], dtype=np.float64).reshape(-1, 2) + 0.5
+    r = np.array([k2[m.trainIdx].pt for m in good], dtype=np.float64).reshape(-1, 2) + 0.5
+    return q, r
+
+
+def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):
+    import pycolmap
+
+    cam = pycolmap.Camera(
+        model="PINHOLE",
+        width=int(width),
+        height=int(height),
+        params=[K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]],
+    )
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.max_error = max_error_px
+    res = pycolmap.estimate_and_refine_absolute_pose(uv_N2, X_N3, cam, opts)
+    if res is None:
+        return None
+    cfw = res["cam_from_world"]
+    R_cw, t_cw = np.asarray(cfw.rotation.matrix()), np.asarray(cfw.translation)
+    R, c = geo.invert_rt(R_cw, t_cw)
+    return R, c, int(res["num_inliers"])
+
+
+def refine(
+    nerf,
+    query_rgb: np.ndarray,
+    K_33: np.ndarray,
+    R_wfc_33: np.ndarray,
+    centre_3: np.ndarray,
+    config: RefineConfig,
+    appearance=None,
+) -> Refinement:
+    t0 = time.time()
+    h, w = query_rgb.shape[:2]
+    R, c = R_wfc_33, centre_3
+    best_inl, refined, n_matches, note = 0, False, 0, None
+    for _ in range(config.iterations):
+        rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
+        render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        q_uv, r_uv = match(query_rgb, render, config.ratio)
+        n_matches = len(q_uv)
+        if n_matches < config.min_inliers:
+            note = f"{n_matches} matches (< {config.min_inliers})"
+            break
+        iu = np.clip(r_uv[:, 0].astype(int), 0, w - 1)
+        iv = np.clip(r_uv[:, 1].astype(int), 0, h - 1)
+        z = depth[iv, iu]
+        good = np.isfinite(z) & (z > 0) & (acc[iv, iu] >= config.min_accumulation)
+        if good.sum() < config.min_inliers:
+            note = f"{int(good.sum())} matches with reliable depth (< {config.min_inliers})"
+            break
+        rays = geo.cam_directions(r_uv[good], K_33) @ R.T
+        X = c + rays * z[good, None]
+        res = pnp(q_uv[good], X, K_33, w, h, config.max_error_px)
+        if res is None or res[2] < config.min_inliers or res[2] <= best_inl:
+            if res is None or res[2] < config.min_inliers:
+                note = f"PnP found {0 if res is None else res[2]} inliers (< {config.min_inliers})"
+            break
+        R, c, best_inl = res[0], res[1], res[2]
+        refined = True
+        note = None
+    return Refinement(
+        R, c, refined, best_inl, n_matches, time.time() - t0, None if refined else note
+    )

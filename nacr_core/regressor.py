@@ -1,0 +1,238 @@
+"""Camera-ray regressor (improved DIMM): backbone tokens + reference-token conditioning +
+patch-level decoder (parallel multi-mapper fused by semantic attention) + ray-confidence head.
+
+The weights-free `cnn` backbone (the `cpu` preset's default) is a small residual CNN trained with
+the scene: stride = patch size, per-patch tokens plus a pooled global (camera) token. Rays are
+predicted in a normalised scene frame (centre and scale of the mapping cameras, stored with the
+model) and returned in the world frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import geometry as geo
+
+
+@dataclass(frozen=True)
+class RegressorConfig:
+    backbone: str = "cnn"
+    """Backbone: `cnn` (weights-free, trained with the scene)."""
+    patch: int = 8
+    """Patch size in pixels (the backbone's stride); 14 for DINOv2 backbones."""
+    width: int = 96
+    """Token dimension D."""
+    mappers: int = 4
+    """Parallel mappers in the decoder, fused by semantic attention."""
+    hidden: int = 256
+    """Hidden width of each mapper."""
+    references: int = 3
+    """Reference views whose tokens condition each query patch (0 disables conditioning)."""
+    confidence: bool = True
+    """Predict ray confidences (False: constant confidence 1, as baseline DIMM)."""
+    pos_frequencies: int = 6
+    """Fourier frequencies of the image-location feature."""
+
+
+class GradReverse(torch.autograd.Function):
+    """Identity forward, negated gradient backward: the extractor learns to fool the
+    discriminator while the discriminator learns to tell real from rendered."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g):
+        return -g
+
+
+def _block(i, o, stride):
+    return nn.Sequential(
+        nn.Conv2d(i, o, 3, stride, 1),
+        nn.GroupNorm(8, o),
+        nn.GELU(),
+        nn.Conv2d(o, o, 3, 1, 1),
+        nn.GroupNorm(8, o),
+        nn.GELU(),
+    )
+
+
+class CnnBackbone(nn.Module):
+    """Residual CNN, stride `patch` (a power of two), tokens (B, N, D) + global token (B, D)."""
+
+    def __init__(self, patch: int, width: int):
+        super().__init__()
+        n_down = int(round(math.log2(patch)))
+        if 2**n_down != patch:
+            raise ValueError(f"cnn backbone needs a power-of-two patch size, got {patch}")
+        chans = [32, 48, 64, 96, 128][:n_down]
+        layers, c_in = [], 3
+        for c in chans:
+            layers.append(_block(c_in, c, 2))
+            c_in = c
+        self.stem = nn.Sequential(*layers)
+        self.frozen = nn.Identity()
+        # The trainable "last blocks" that the adversarial loss adapts.
+        self.last = nn.Sequential(_block(c_in, width, 1), nn.Conv2d(width, width, 1))
+        self.global_mlp = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, width))
+
+    def forward(self, img_B3HW):
+        f = self.last(self.stem(img_B3HW))
+        tokens = f.flatten(2).transpose(1, 2)  # (B, N, D) row-major patches
+        return tokens, self.global_mlp(tokens.mean(1))
+
+
+class Decoder(nn.Module):
+    """DIMM patch head: [local, global, location, reference tokens] -> parallel mappers fused by
+    semantic attention -> (direction, moment, c_d, c_m)."""
+
+    def __init__(self, in_dim: int, config: RegressorConfig):
+        super().__init__()
+        self.mappers = nn.ModuleList(
+            [
+                nn.Sequential(
+                    nn.Linear(in_dim, config.hidden),
+                    nn.GELU(),
+                    nn.Linear(config.hidden, config.hidden),
+                    nn.GELU(),
+                )
+                for _ in range(config.mappers)
+            ]
+        )
+        self.attn = nn.Linear(config.hidden, 1)
+        self.out = nn.Sequential(
+            nn.Linear(config.hidden, config.hidden), nn.GELU(), nn.Linear(config.hidden, 8)
+        )
+        self.confidence = config.confidence
+
+    def forward(self, x_PC):
+        h = torch.stack([m(x_PC) for m in self.mappers], 1)  # (P, M, H)
+        a = torch.softmax(self.attn(h), dim=1)
+        o = self.out((a * h).sum(1))
+        d = F.normalize(o[:, :3], dim=-1)
+        if self.confidence:
+            conf = F.softplus(o[:, 6:8]) + 1e-3
+        else:
+            conf = torch.ones_like(o[:, 6:8])
+        return d, o[:, 3:6], conf[:, 0], conf[:, 1]
+
+
+def location_features(uv_N2: torch.Tensor, size_2: tuple[int, int], n_freq: int):
+    x = uv_N2 / torch.tensor(size_2, dtype=uv_N2.dtype, device=uv_N2.device) * 2 - 1
+    f = 2.0 ** torch.arange(n_freq, dtype=x.dtype, device=x.device) * math.pi
+    ang = x[..., None] * f
+    return torch.cat([x, ang.sin().flatten(-2), ang.cos().flatten(-2)], -1)
+
+
+class RayRegressor(nn.Module):
+    def __init__(self, config: RegressorConfig, centre_3=(0, 0, 0), scale: float = 1.0):
+        super().__init__()
+        self.config = config
+        if config.backbone != "cnn":
+            raise ValueError(f"unknown backbone {config.backbone!r}; available: cnn")
+        D = config.width
+        self.backbone = CnnBackbone(config.patch, D)
+        loc_dim = 2 + 4 * config.pos_frequencies
+        self.decoder = Decoder(D * (2 + config.references) + loc_dim, config)
+        self.discriminator = nn.Sequential(nn.Linear(D, 64), nn.GELU(), nn.Linear(64, 1))
+        self.register_buffer("centre", torch.tensor(centre_3, dtype=torch.float32))
+        self.register_buffer("scale", torch.tensor(float(scale)))
+        self.register_buffer("ref_images", torch.zeros(0))
+
+    def set_references(self, images_R3HW: torch.Tensor) -> None:
+        self.ref_images = images_R3HW.float()
+
+    def tokens(self, img_B3HW):
+        return self.backbone(img_B3HW)
+
+    def features(self, img_B3HW):
+        """Per-patch decoder inputs (B, N, C), the patch tokens (B, N, D) and patch uv."""
+        B, _, H, W = img_B3HW.shape
+        p = self.config.patch
+        nv, nu = H // p, W // p
+        tok, glob = self.tokens(img_B3HW[:, :, : nv * p, : nu * p])
+        parts = [tok, glob[:, None].expand(-1, tok.shape[1], -1)]
+        if self.config.references:
+            ref_img = self.ref_images
+            if ref_img.shape[-2:] != (nv * p, nu * p):
+                ref_img = F.interpolate(
+                    ref_img, size=(nv * p, nu * p), mode="bilinear", align_corners=False
+                )
+            ref_tok, _ = self.tokens(ref_img)  # (R, N, D)
+            parts.append(ref_tok.transpose(0, 1).reshape(1, tok.shape[1], -1).expand(B, -1, -1))
+        uv = torch.as_tensor(
+            geo.patch_centres(nu * p, nv * p, p), dtype=img_B3HW.dtype, device=img_B3HW.device
+        )
+        parts.append(
+            location_features(uv, (W, H), self.config.pos_frequencies)[None].expand(B, -1, -1)
+        )
+        return torch.cat(parts, -1), tok, uv
+
+    def decode(self, x_PC):
+        """Normalised-frame rays of patch features: d, m (normalised), c_d, c_m."""
+        return self.decoder(x_PC)
+
+    def to_world(self, d_P3, m_P3):
+        """Normalised moments -> world moments: m_w = mu x d + s m."""
+        return d_P3, torch.cross(self.centre.expand_as(d_P3), d_P3, dim=-1) + self.scale * m_P3
+
+    @torch.no_grad()
+    def predict(self, img_B3HW):
+        """World rays for every patch: d (B, N, 3), m (B, N, 3), c_d, c_m (B, N), uv (N, 2)."""
+        x, _, uv = self.features(img_B3HW)
+        B, N, C = x.shape
+        d, m, cd, cm = self.decode(x.reshape(B * N, C))
+        d, m = self.to_world(d, m)
+        return (d.reshape(B, N, 3), m.reshape(B, N, 3), cd.reshape(B, N), cm.reshape(B, N), uv)
+
+    def save(self, path) -> None:
+        torch.save({"config": asdict(self.config), "state": self.state_dict()}, path)
+
+    @classmethod
+    def load(cls, path, device="cpu") -> RayRegressor:
+        blob = torch.load(path, map_location=device, weights_only=True)
+        model = cls(RegressorConfig(**blob["config"]))
+        model.ref_images = blob["state"]["ref_images"]
+        model.load_state_dict(blob["state"])
+        return model.to(device).eval()
+
+
+def image_tensor(rgb_HW3: np.ndarray) -> torch.Tensor:
+    """uint8 RGB -> float (3, H, W), normalised per channel to roughly zero mean."""
+    x = torch.as_tensor(rgb_HW3, dtype=torch.float32).permute(2, 0, 1) / 255.0
+    return (x - 0.45) / 0.25
+
+
+def select_references(
+    R_N33: np.ndarray, centres_N3: np.ndarray, k: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """k-means over mapping poses (normalised position + viewing direction); returns the index
+    of the frame nearest each centroid and its cluster id."""
+    c = (centres_N3 - centres_N3.mean(0)) / max(geo.scene_scale(centres_N3), 1e-9)
+    x = np.concatenate([c, R_N33[:, :, 2]], 1)
+    rng = np.random.default_rng(seed)
+    k = min(k, len(x))
+    # k-means++ initialisation, then Lloyd iterations
+    cent = [x[rng.integers(len(x))]]
+    for _ in range(1, k):
+        d2 = np.min([((x - ci) ** 2).sum(1) for ci in cent], 0)
+        cent.append(x[rng.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[0])
+    cent = np.array(cent)
+    for _ in range(50):
+        lab = ((x[:, None] - cent[None]) ** 2).sum(-1).argmin(1)
+        new = np.array([x[lab == j].mean(0) if np.any(lab == j) else cent[j] for j in range(k)])
+        if np.allclose(new, cent):
+            break
+        cent = new
+    picks = []
+    for j in range(k):
+        order = np.argsort(((x - cent[j]) ** 2).sum(1))
+        picks.append(next(i for i in order if i not in picks))
+    return np.array(picks), np.arange(k)

@@ -1,0 +1,261 @@
+"""Two-stage NaCR training of the ray regressor.
+
+Stage 1: L = beta L_RC + gamma L_A on a real:synthetic mix (2:1). Stage 2 adds mu L_R, the
+patch-level photometric loss: for every sampled patch, s x s rays spread over the patch from
+the predicted ray are rendered by the frozen scene NeRF and compared with the image patch; the
+gradient flows through the NeRF into the predicted ray.
+
+Gradient decorrelation: each step draws its patches at random from several images (real and
+rendered), so that one step's patches are not one image's correlated neighbourhood; with the
+weights-free backbone the whole network trains, so features cannot be cached once as ACE does
+with a frozen encoder (that buffer applies to frozen-backbone variants).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import geometry as geo
+from .regressor import GradReverse, RayRegressor, RegressorConfig, image_tensor
+
+log = logging.getLogger("nacr")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1500
+    """Optimisation steps of this stage."""
+    lr: float = 1e-3
+    """AdamW learning rate (cosine-decayed to 1% over the stage)."""
+    weight_decay: float = 0.01
+    """AdamW weight decay."""
+    real_per_step: int = 4
+    """Real images per step."""
+    synthetic_per_step: int = 2
+    """Rendered images per step (paper: real:synthetic = 2:1); 0 disables augmentation."""
+    patches_per_step: int = 1024
+    """Patches drawn (shuffled across the step's images) for the losses."""
+    alpha: float = 0.1
+    """Confidence regulariser in L_RC."""
+    beta: float = 1.0
+    """Weight of L_RC."""
+    gamma: float = 0.2
+    """Weight of the adversarial loss (0 disables it)."""
+    mu: float = 0.0
+    """Weight of the rendering loss L_R (stage 2: 0.1)."""
+    render_patches: int = 128
+    """Patches per step that the rendering loss renders."""
+    render_rays: int = 3
+    """s: the rendering loss renders s x s rays per patch."""
+    log_every: int = 100
+    """Steps between progress lines / log rows."""
+
+
+@dataclass
+class TrainingImages:
+    images: list[np.ndarray]
+    """RGB uint8 (H, W, 3)."""
+    K: np.ndarray
+    """(N, 3, 3) intrinsics."""
+    R: np.ndarray
+    """(N, 3, 3) world_from_cam rotations."""
+    centres: np.ndarray
+    """(N, 3) camera centres, world frame."""
+
+
+def gt_rays(model: RayRegressor, K_B33, R_B33, c_B3, uv_N2):
+    """Ground-truth normalised-frame rays of every patch: d, m (B, N, 3)."""
+    Kinv = torch.linalg.inv(K_B33)
+    uv1 = torch.cat([uv_N2, torch.ones_like(uv_N2[:, :1])], 1)
+    dirs = F.normalize(torch.einsum("bij,nj->bni", Kinv, uv1), dim=-1)
+    d = torch.einsum("bij,bnj->bni", R_B33, dirs)
+    c = (c_B3 - model.centre) / model.scale
+    m = torch.cross(c[:, None].expand_as(d), d, dim=-1)
+    return d, m
+
+
+def ray_confidence_loss(d, m, cd, cm, d_gt, m_gt, alpha):
+    """L_RC = c_d ||d_gt - d||^2 + c_m ||m_gt - m||^2 - alpha log(c_d c_m), mean over rays."""
+    return (
+        cd * ((d_gt - d) ** 2).sum(-1) + cm * ((m_gt - m) ** 2).sum(-1) - alpha * torch.log(cd * cm)
+    ).mean()
+
+
+def patch_subrays(model, d_P3, m_P3, R_P33, c_P3, K_P33, s: int, patch: int):
+    """World rays spread over each patch from its predicted (normalised) ray.
+
+    The origin is the point on the predicted line nearest the camera centre; the s x s
+    directions are the predicted direction offset, to first order, by the pixel offsets
+    through the camera's rotation and focal lengths. Gradients reach d and m.
+    """
+    dw, mw = model.to_world(d_P3, m_P3)
+    p0 = torch.cross(dw, mw, dim=-1)  # closest point to the origin (unit d)
+    o = p0 + ((c_P3 - p0) * dw).sum(-1, keepdim=True) * dw
+    off = ((torch.arange(s, dtype=d_P3.dtype, device=d_P3.device) + 0.5) / s - 0.5) * patch
+    du, dv = torch.meshgrid(off, off, indexing="xy")
+    du, dv = du.reshape(-1), dv.reshape(-1)  # (S,)
+    shift = R_P33[:, None, :, 0] * (du[None, :, None] / K_P33[:, None, 0:1, 0]) + R_P33[
+        :, None, :, 1
+    ] * (dv[None, :, None] / K_P33[:, None, 1:2, 1])
+    dirs = F.normalize(dw[:, None] + shift, dim=-1)  # (P, S, 3)
+    return o[:, None].expand_as(dirs), dirs, du, dv
+
+
+def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
+    """Bilinear image colours (P, S, 3) at patch centre + offsets (pixel coordinates)."""
+    H, W = img_B3HW01.shape[-2:]
+    u = uv_P2[:, None, 0] + du_S[None]
+    v = uv_P2[:, None, 1] + dv_S[None]
+    grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)  # align_corners=False convention
+    out = []
+    for b in torch.unique(b_P):
+        sel = b_P == b
+        g = grid[sel][None]
+        out.append(
+            (sel, F.grid_sample(img_B3HW01[b : b + 1], g, align_corners=False)[0].permute(1, 2, 0))
+        )
+    res = torch.zeros(len(b_P), len(du_S), 3, dtype=img_B3HW01.dtype, device=img_B3HW01.device)
+    for sel, v_ in out:
+        res[sel] = v_
+    return res
+
+
+def make_model(real: TrainingImages, ref_idx: np.ndarray, config: RegressorConfig, device):
+    centre = real.centres.mean(0)
+    scale = max(np.linalg.norm(real.centres - centre, axis=1).max(), 1e-6)
+    model = RayRegressor(config, centre, scale).to(device)
+    if config.references:
+        model.set_references(
+            torch.stack([image_tensor(real.images[i]) for i in ref_idx]).to(device)
+        )
+    return model
+
+
+def train(
+    model: RayRegressor,
+    real: TrainingImages,
+    synthetic: TrainingImages | None,
+    config: TrainConfig,
+    device: str = "cpu",
+    seed: int = 0,
+    nerf=None,
+    progress=None,
+) -> list[dict]:
+    """Train `model` in place for one stage; returns log rows (step, seconds, metric, value)."""
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    model.train()
+    if config.mu > 0 and nerf is None:
+        raise ValueError("the rendering loss (mu > 0) needs the scene NeRF")
+    if nerf is not None:
+        for p in nerf.parameters():
+            p.requires_grad_(False)
+    params = [p for n, p in model.named_parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=config.lr / 100)
+    sets = [(real, config.real_per_step, 1.0)]
+    if synthetic is not None and len(synthetic.images) and config.synthetic_per_step:
+        sets.append((synthetic, config.synthetic_per_step, 0.0))
+    tens = {id(s): [image_tensor(im) for im in s.images] for s, _, _ in sets}
+    rows, t0 = [], time.time()
+    acc: dict[str, list[float]] = {}
+    for step in range(1, config.steps + 1):
+        imgs, Ks, Rs, cs, labels = [], [], [], [], []
+        for s, n, label in sets:
+            for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
+                imgs.append(tens[id(s)][i])
+                Ks.append(s.K[i])
+                Rs.append(s.R[i])
+                cs.append(s.centres[i])
+                labels.append(label)
+        batch = torch.stack(imgs).to(device)
+        K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
+        R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
+        c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
+        x, tok, uv = model.features(batch)
+        B, N, C = x.shape
+        d_gt, m_gt = gt_rays(model, K, R, c, uv)
+        pick = torch.as_tensor(
+            rng.choice(B * N, size=min(config.patches_per_step, B * N), replace=False),
+            device=device,
+        )
+        b_idx, n_idx = pick // N, pick % N
+        d, m, cd, cm = model.decode(x.reshape(B * N, C)[pick])
+        l_rc = ray_confidence_loss(
+            d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha
+        )
+        loss = config.beta * l_rc
+        terms = {"loss_rc": float(l_rc)}
+        if config.gamma > 0 and len(sets) > 1:
+            y = torch.as_tensor(labels, dtype=torch.float32, device=device)[b_idx]
+            logits = model.discriminator(GradReverse.apply(tok.reshape(B * N, -1)[pick]))[:, 0]
+            l_adv = (torch.sigmoid(logits) - y).abs().mean()
+            loss = loss + config.gamma * l_adv
+            terms["loss_adv"] = float(l_adv)
+        if config.mu > 0:
+            k = min(config.render_patches, len(pick))
+            o, dirs, du, dv = patch_subrays(
+                model,
+                d[:k],
+                m[:k],
+                R[b_idx[:k]],
+                c[b_idx[:k]],
+                K[b_idx[:k]],
+                config.render_rays,
+                model.config.patch,
+            )
+            rgb, _, _ = nerf.render(o.reshape(-1, 3), dirs.reshape(-1, 3))
+            target = sample_patch_colours(batch * 0.25 + 0.45, b_idx[:k], uv[n_idx[:k]], du, dv)
+            l_r = ((rgb.reshape(k, -1, 3) - target) ** 2).sum(-1).mean()
+            loss = loss + config.mu * l_r
+            terms["loss_r"] = float(l_r)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            cos = (d * d_gt[b_idx, n_idx]).sum(-1).clamp(-1, 1)
+            terms["dir_err_deg"] = float(torch.rad2deg(torch.acos(cos)).mean())
+            terms["loss"] = float(loss)
+        for k_, v in terms.items():
+            acc.setdefault(k_, []).append(v)
+        if step % config.log_every == 0 or step == config.steps:
+            el = time.time() - t0
+            means = {k_: float(np.mean(v)) for k_, v in acc.items()}
+            rows += [dict(step=step, seconds=el, metric=k_, value=v) for k_, v in means.items()]
+            acc = {}
+            (progress or log.info)(
+                f"train step {step}/{config.steps} "
+                + " ".join(f"{k_} {v:.4f}" for k_, v in means.items())
+                + f" ({el:.0f} s)"
+            )
+    model.eval()
+    return rows
+
+
+def images_from(frame_set, idx) -> TrainingImages:
+    return TrainingImages(
+        [frame_set.image(i) for i in idx],
+        frame_set.K_N33[idx],
+        frame_set.R_N33[idx],
+        frame_set.centres_N3[idx],
+    )
+
+
+def centre_rays_error(model: RayRegressor, imgs: TrainingImages, device="cpu") -> float:
+    """Mean angular error (deg) of predicted patch directions on a set of images."""
+    errs = []
+    for i, im in enumerate(imgs.images):
+        d, _, _, _, uv = model.predict(image_tensor(im)[None].to(device))
+        K = imgs.K[i]
+        gt = geo.cam_directions(uv.cpu().numpy(), K) @ imgs.R[i].T
+        cos = np.clip((d[0].cpu().numpy() * gt).sum(1), -1, 1)
+        errs.append(np.rad2deg(np.arccos(cos)).mean())
+    return float(np.mean(errs))

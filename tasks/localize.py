@@ -1,0 +1,263 @@
+"""LocalizeQueries, RefinePoses (NPR) and EvaluateScene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+import data_contracts as dc
+from data_contracts import read_manifest
+from nacr_core import geometry as geo
+from nacr_core import localize, metrics, nerf, presets, refine, regressor
+
+from .common import frames, seed_of
+from .ingest import IngestScene
+from .nerf import FitNerf
+from .regressor import TrainStage2, _RegressorStage
+
+
+def _pose_columns(rows: list[dict]) -> dict:
+    cols = {k: [] for k in dc.POSES.columns}
+    for r in rows:
+        R, c = r.get("R"), r.get("c")
+        q = geo.quat_from_rotation(R) if R is not None else [None] * 4
+        for k, v in zip(dc.QUAT, q):
+            cols[k].append(None if v is None else float(v))
+        for k, v in zip(dc.CENTRE, c if c is not None else [None] * 3):
+            cols[k].append(None if v is None else float(v))
+        for k in ("frame_id", "status", "inliers", "matches", "mean_confidence", "seconds", "note"):
+            cols[k].append(r.get(k))
+    return cols
+
+
+def read_poses(path: Path) -> dict[str, tuple]:
+    """frame_id -> (status, R or None, centre or None, row dict)."""
+    t = dc.read_table(path, dc.POSES).to_pylist()
+    out = {}
+    for r in t:
+        ok = r["qw"] is not None
+        R = geo.rotation_from_quat([r[k] for k in dc.QUAT]) if ok else None
+        c = np.array([r[k] for k in dc.CENTRE]) if ok else None
+        out[r["frame_id"]] = (r["status"], R, c, r)
+    return out
+
+
+class LocalizeQueries(_RegressorStage):
+    """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
+
+    CODE_VERSION = 1
+    STAGE = "stage2"
+    resources = {}
+
+    def requires(self):
+        return {
+            "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
+            "TrainStage2": self.clone(TrainStage2),
+        }
+
+    def config(self):
+        return presets.resolve(self.preset_name, "localize", localize.LocalizeConfig)
+
+    def build(self, out_dir: Path) -> dict:
+        fs = frames(self.upstream_dir("IngestScene"))
+        model = regressor.RayRegressor.load(
+            self.upstream_dir("TrainStage2") / "regressor.pt", self.torch_device
+        )
+        scale = geo.scene_scale(fs.centres_N3[fs.select("train")])
+        rng = np.random.default_rng(seed_of(self.version()))
+        rays = {k: [] for k in dc.RAYS.columns}
+        rows = []
+        for i in fs.select("test"):
+            loc = localize.localize(
+                model, fs.image(i), fs.K_N33[i], scale, self.config(), rng, self.torch_device
+            )
+            n = len(loc.uv_N2)
+            rays["frame_id"] += [fs.frame_ids[i]] * n
+            for k, v in (
+                ("patch_u", loc.uv_N2[:, 0]),
+                ("patch_v", loc.uv_N2[:, 1]),
+                ("c_d", loc.c_d_N),
+                ("c_m", loc.c_m_N),
+            ):
+                rays[k] += v.tolist()
+            for j, k in enumerate(dc.RAY_D):
+                rays[k] += loc.d_N3[:, j].tolist()
+            for j, k in enumerate(dc.RAY_M):
+                rays[k] += loc.m_N3[:, j].tolist()
+            rows.append(
+                dict(
+                    frame_id=fs.frame_ids[i],
+                    R=loc.R_world_from_cam_33,
+                    c=loc.centre_3,
+                    status="ok" if loc.centre_3 is not None else "failed",
+                    inliers=loc.inliers,
+                    matches=None,
+                    mean_confidence=float(np.mean(loc.c_d_N * loc.c_m_N)),
+                    seconds=loc.seconds,
+                    note=loc.note,
+                )
+            )
+        dc.write_table(rays, dc.RAYS, out_dir / "rays.parquet")
+        dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
+        return {
+            "queries": len(rows),
+            "failed": sum(r["status"] == "failed" for r in rows),
+            "seconds_per_query": float(np.mean([r["seconds"] for r in rows] or [0])),
+        }
+
+
+class RefinePoses(_RegressorStage):
+    """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
+
+    CODE_VERSION = 1
+    STAGE = "stage2"
+    resources = {}
+
+    def requires(self):
+        return {
+            "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
+            "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
+            "LocalizeQueries": self.clone(LocalizeQueries),
+        }
+
+    def config(self):
+        return presets.resolve(self.preset_name, "refine", refine.RefineConfig)
+
+    def build(self, out_dir: Path) -> dict:
+        fs = frames(self.upstream_dir("IngestScene"))
+        model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
+        crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
+        rows = []
+        for i in fs.select("test"):
+            fid = fs.frame_ids[i]
+            status, R, c, row = crr[fid]
+            if R is None:
+                rows.append(
+                    dict(
+                        frame_id=fid,
+                        status="failed",
+                        inliers=0,
+                        matches=None,
+                        mean_confidence=row["mean_confidence"],
+                        seconds=0.0,
+                        note=f"no CRR pose to refine ({row['note']})",
+                    )
+                )
+                continue
+            ref = refine.refine(model, fs.image(i), fs.K_N33[i], R, c, self.config())
+            rows.append(
+                dict(
+                    frame_id=fid,
+                    R=ref.R_world_from_cam_33,
+                    c=ref.centre_3,
+                    status="refined" if ref.refined else "kept_unrefined",
+                    inliers=ref.inliers,
+                    matches=ref.matches,
+                    mean_confidence=row["mean_confidence"],
+                    seconds=ref.seconds + row["seconds"],
+                    note=ref.note,
+                )
+            )
+        dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
+        return {"refined": sum(r["status"] == "refined" for r in rows), "queries": len(rows)}
+
+
+class EvaluateScene(_RegressorStage):
+    """Errors of CRR and CRR + NPR against the ground truth, metrics.json and report.html."""
+
+    CODE_VERSION = 1
+    STAGE = "stage2"
+    resources = {}
+
+    def requires(self):
+        return {
+            "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
+            "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
+            "LocalizeQueries": self.clone(LocalizeQueries),
+            "RefinePoses": self.clone(RefinePoses),
+        }
+
+    def build(self, out_dir: Path) -> dict:
+        ing_dir = self.upstream_dir("IngestScene")
+        fs = frames(ing_dir)
+        train, test = fs.select("train"), fs.select("test")
+        scale = geo.scene_scale(fs.centres_N3[train])
+        metric = bool(read_manifest(ing_dir / "manifest.json")["figures"].get("metric"))
+        fids = [fs.frame_ids[i] for i in test]
+        errs, summary, tracks = {}, {}, {"ground truth": fs.centres_N3[test]}
+        cols = {k: [] for k in dc.ERRORS.columns}
+        for method, stage in (("crr", "LocalizeQueries"), ("npr", "RefinePoses")):
+            poses = read_poses(self.upstream_dir(stage) / "poses.parquet")
+            e = metrics.pose_errors(
+                fids,
+                [poses[f][1] for f in fids],
+                [poses[f][2] for f in fids],
+                fs.R_N33[test],
+                fs.centres_N3[test],
+            )
+            secs = np.mean([poses[f][3]["seconds"] for f in fids]) if fids else 0.0
+            errs[method] = e
+            summary[method] = metrics.summarise(e, scale, metric, secs)
+            tracks[method] = np.array(
+                [poses[f][2] if poses[f][2] is not None else [np.nan] * 3 for f in fids]
+            ).reshape(-1, 3)
+            for j, f in enumerate(fids):
+                cols["frame_id"].append(f)
+                cols["method"].append(method)
+                cols["status"].append(poses[f][0])
+                for k, v in (
+                    ("rot_deg", e.rot_deg[j]),
+                    ("trans", e.trans[j]),
+                    ("trans_rel", e.trans[j] / scale),
+                ):
+                    cols[k].append(None if not np.isfinite(v) else float(v))
+        dc.write_table(cols, dc.ERRORS, out_dir / "errors.parquet")
+        summary["scene_scale"] = scale
+        (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
+        model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
+        npr = read_poses(self.upstream_dir("RefinePoses") / "poses.parquet")
+        pairs = []
+        for i in test[:4]:
+            _, R, c, _ = npr[fs.frame_ids[i]]
+            if R is not None:
+                rgb, _, _ = model.render_image(fs.K_N33[i], R, c, *fs.sizes_N2[i])
+                pairs.append(
+                    (fs.frame_ids[i], fs.image(i), (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
+                )
+        stages = []
+        for name, task in self._all_upstream().items():
+            m = read_manifest(task.artifact_dir / "manifest.json")
+            stages.append(
+                {
+                    "stage": name,
+                    "version": m["version"],
+                    "duration_s": m["duration_s"],
+                    "figures": m["figures"],
+                }
+            )
+        metrics.write_report(
+            out_dir / "report.html",
+            self.scene,
+            {k: v for k, v in summary.items() if isinstance(v, dict)},
+            errs,
+            tracks,
+            fs.centres_N3[train],
+            pairs,
+            stages,
+        )
+        return {
+            f"{m}_{k}": summary[m][k]
+            for m in ("crr", "npr")
+            for k in ("median_rot_deg", "median_trans", "median_trans_rel")
+        }
+
+    def _all_upstream(self) -> dict:
+        seen, todo = {}, list(self.upstream().values())
+        while todo:
+            t = todo.pop()
+            if t.get_task_family() not in seen:
+                seen[t.get_task_family()] = t
+                todo += list(t.upstream().values())
+        return dict(sorted(seen.items()))

@@ -1,0 +1,208 @@
+"""FitNerf, RenderViews and FilterViews: the scene NeRF and its augmentation views."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+import data_contracts as dc
+from nacr_core import datasets, nerf, novel_views, presets, quality
+
+from .base import ArtifactTask
+from .common import frames, last, seed_of, write_log
+from .ingest import IngestScene
+
+
+def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
+    return nerf.TrainingViews(
+        [fs.image(i) for i in idx],
+        [fs.K_N33[i] for i in idx],
+        [fs.R_N33[i] for i in idx],
+        [fs.centres_N3[i] for i in idx],
+        [int(fs.appearance_ids[i]) for i in idx],
+    )
+
+
+class FitNerf(ArtifactTask):
+    CODE_VERSION = 1
+    resources = {"gpu": 1}
+
+    def requires(self):
+        return IngestScene(scene=self.scene, preset=self.preset)
+
+    def config(self):
+        return presets.resolve(self.preset_name, "nerf", nerf.NerfConfig)
+
+    def build(self, out_dir: Path) -> dict:
+        fs = frames(self.upstream_dir("IngestScene"))
+        train, test = fs.select("train"), fs.select("test")
+        model, rows = nerf.fit(
+            training_views(fs, train),
+            self.config(),
+            self.torch_device,
+            seed=seed_of(self.version()),
+            held_out=training_views(fs, test) if test else None,
+        )
+        model.save(out_dir / "nerf.pt")
+        write_log(rows, out_dir / "train_log.parquet")
+        psnrs = []
+        for i in test:
+            rgb, _, _ = model.render_image(
+                fs.K_N33[i], fs.R_N33[i], fs.centres_N3[i], *fs.sizes_N2[i]
+            )
+            psnrs.append(nerf.psnr(rgb, fs.image(i) / 255.0))
+        return {
+            "heldout_psnr": float(np.mean(psnrs)) if psnrs else None,
+            "train_psnr": last(rows, "train_psnr"),
+            "steps": self.config().steps,
+        }
+
+
+def _write_views(out_dir: Path, views: list[dict]) -> None:
+    (out_dir / "images").mkdir(exist_ok=True)
+    for v in views:
+        cv2.imwrite(str(out_dir / v["image_path"]), cv2.cvtColor(v["rgb"], cv2.COLOR_RGB2BGR))
+    cols = datasets.frames_columns(
+        [v["frame_id"] for v in views],
+        ["synthetic"] * len(views),
+        [v["image_path"] for v in views],
+        np.array([v["K"] for v in views]).reshape(-1, 3, 3),
+        np.array([v["R"] for v in views]).reshape(-1, 3, 3),
+        np.array([v["c"] for v in views]).reshape(-1, 3),
+        [v["size"] for v in views],
+        appearance_codes=[v["code"] for v in views],
+    )
+    dc.write_table(cols, dc.FRAMES, out_dir / "frames.parquet")
+
+
+class _NovelViewTask(ArtifactTask):
+    def view_config(self):
+        return presets.resolve(self.preset_name, "novel_views", novel_views.NovelViewConfig)
+
+    def candidates(self, count: int, rng):
+        ingest = frames(self.upstream_dir("IngestScene"))
+        train = ingest.select("train")
+        model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
+        return novel_views.render_candidates(
+            model,
+            ingest.K_N33[train],
+            ingest.R_N33[train],
+            ingest.centres_N3[train],
+            ingest.sizes_N2[train],
+            count,
+            self.view_config(),
+            rng,
+        )
+
+
+class RenderViews(_NovelViewTask):
+    """Novel views at perturbed mapping poses with perturbed appearance (first attempts)."""
+
+    CODE_VERSION = 1
+
+    def requires(self):
+        return {
+            "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
+            "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
+        }
+
+    def config(self):
+        return self.view_config()
+
+    def build(self, out_dir: Path) -> dict:
+        n_train = len(frames(self.upstream_dir("IngestScene")).select("train"))
+        count = int(round(self.config().synthetic_proportion * n_train))
+        rng = np.random.default_rng(seed_of(self.version()))
+        views = []
+        with torch.no_grad():
+            for k, (_, K, R, c, code, rgb) in enumerate(self.candidates(count, rng)):
+                views.append(
+                    dict(
+                        frame_id=f"syn{k:05d}-a0",
+                        image_path=f"images/{k:05d}.png",
+                        K=K,
+                        R=R,
+                        c=c,
+                        code=code,
+                        rgb=rgb,
+                        size=(rgb.shape[1], rgb.shape[0]),
+                    )
+                )
+                if (k + 1) % 10 == 0:
+                    self.set_progress_percentage(100 * (k + 1) // max(count, 1))
+        _write_views(out_dir, views)
+        return {"views": len(views)}
+
+
+class FilterViews(_NovelViewTask):
+    """BRISQUE-score every rendered view; views above the threshold are re-rendered at a new
+    pose (up to max_attempts); quality.parquet records every attempt."""
+
+    CODE_VERSION = 1
+
+    def requires(self):
+        return {
+            "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
+            "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
+            "RenderViews": RenderViews(scene=self.scene, preset=self.preset),
+        }
+
+    def config(self):
+        return presets.resolve(self.preset_name, "quality", quality.QualityConfig)
+
+    def build(self, out_dir: Path) -> dict:
+        cfg = self.config()
+        ingest = frames(self.upstream_dir("IngestScene"))
+        train = ingest.select("train")
+        real = [quality.brisque(ingest.image(i)) for i in train[:: max(1, len(train) // 10)]]
+        thr = novel_views.effective_threshold(cfg, real)
+        rendered = frames(self.upstream_dir("RenderViews"))
+        tab = dc.read_table(self.upstream_dir("RenderViews") / "frames.parquet", dc.FRAMES)
+        codes = tab.column("appearance_code").to_pylist()
+        rng = np.random.default_rng(seed_of(self.version()))
+        q = {k: [] for k in ("frame_id", "slot", "attempt", "brisque", "kept")}
+        kept = []
+        for slot in range(len(rendered)):
+            cand = (
+                slot,
+                rendered.K_N33[slot],
+                rendered.R_N33[slot],
+                rendered.centres_N3[slot],
+                np.asarray(codes[slot]),
+                rendered.image(slot),
+            )
+            for attempt in range(cfg.max_attempts):
+                if attempt:
+                    with torch.no_grad():
+                        cand = (slot, *next(iter(self.candidates(1, rng)))[1:])
+                s = quality.brisque(cand[5])
+                ok = bool(np.isfinite(s) and s <= thr)
+                fid = f"syn{slot:05d}-a{attempt}"
+                for k, v in zip(q, (fid, slot, attempt, float(s), ok)):
+                    q[k].append(v)
+                if ok:
+                    kept.append(
+                        dict(
+                            frame_id=fid,
+                            image_path=f"images/{slot:05d}.png",
+                            K=cand[1],
+                            R=cand[2],
+                            c=cand[3],
+                            code=cand[4],
+                            rgb=cand[5],
+                            size=(cand[5].shape[1], cand[5].shape[0]),
+                        )
+                    )
+                    break
+        _write_views(out_dir, kept)
+        dc.write_table(q, dc.QUALITY, out_dir / "quality.parquet")
+        return {
+            "threshold": thr,
+            "kept": len(kept),
+            "slots": len(rendered),
+            "attempts": len(q["slot"]),
+            "real_brisque_median": float(np.median(real)),
+        }

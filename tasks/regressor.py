@@ -1,0 +1,199 @@
+"""SelectReferenceViews, TrainStage1 and TrainStage2: the camera-ray regressor."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import luigi
+import numpy as np
+
+import data_contracts as dc
+from nacr_core import geometry as geo
+from nacr_core import nerf, presets, regressor, training
+
+from .base import ArtifactTask
+from .common import frames, last, seed_of, write_log
+from .ingest import IngestScene
+from .nerf import FilterViews, FitNerf
+
+
+class SelectReferenceViews(ArtifactTask):
+    """k-means over the mapping poses; the frames nearest the centroids condition the model."""
+
+    CODE_VERSION = 1
+    references = luigi.IntParameter(default=3, description="number of reference views")
+
+    def requires(self):
+        return IngestScene(scene=self.scene, preset=self.preset)
+
+    def build(self, out_dir: Path) -> dict:
+        fs = frames(self.upstream_dir("IngestScene"))
+        train = np.array(fs.select("train"))
+        picks, clusters = regressor.select_references(
+            fs.R_N33[train], fs.centres_N3[train], self.references, seed_of(self.version())
+        )
+        idx = train[picks]
+        q = geo.quat_from_rotation(fs.R_N33[idx]).reshape(-1, 4)
+        c = fs.centres_N3[idx]
+        cols = {
+            "frame_id": [fs.frame_ids[i] for i in idx],
+            "cluster": clusters.tolist(),
+            **{k: q[:, j] for j, k in enumerate(dc.QUAT)},
+            **{k: c[:, j] for j, k in enumerate(dc.CENTRE)},
+        }
+        dc.write_table(cols, dc.REFERENCES, out_dir / "references.parquet")
+        return {"references": [fs.frame_ids[i] for i in idx]}
+
+
+class _RegressorStage(ArtifactTask):
+    """Ablation switches shared by both stages (the paper's component table)."""
+
+    resources = {"gpu": 1}
+    nerf_aug = luigi.BoolParameter(
+        default=True,
+        parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+        description="train on NeRF-rendered views too",
+    )
+    reference_views = luigi.BoolParameter(
+        default=True,
+        parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+        description="condition on reference-view tokens",
+    )
+    confidence = luigi.BoolParameter(
+        default=True,
+        parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+        description="predict ray confidences",
+    )
+    single_stage = luigi.BoolParameter(default=False, description="L_R from the start")
+    mu = luigi.FloatParameter(default=-1.0, description="rendering-loss weight; <0: preset")
+    backbone = luigi.Parameter(default="", description="backbone; empty: preset")
+
+    def regressor_config(self) -> regressor.RegressorConfig:
+        cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
+        return dataclasses.replace(
+            cfg,
+            references=cfg.references if self.reference_views else 0,
+            confidence=self.confidence,
+            backbone=self.backbone or cfg.backbone,
+        )
+
+    def stage_config(self, stage: str) -> training.TrainConfig:
+        cfg = presets.resolve(self.preset_name, stage, training.TrainConfig)
+        stage2 = presets.resolve(self.preset_name, "stage2", training.TrainConfig)
+        mu = self.mu if self.mu >= 0 else stage2.mu
+        if not self.nerf_aug:
+            cfg = dataclasses.replace(cfg, synthetic_per_step=0, gamma=0.0)
+        if stage == "stage2":
+            return dataclasses.replace(cfg, mu=mu, steps=0 if self.single_stage else cfg.steps)
+        return dataclasses.replace(cfg, mu=mu if self.single_stage else 0.0)
+
+    def inputs(self) -> dict:
+        req = {
+            "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
+            "SelectReferenceViews": SelectReferenceViews(scene=self.scene, preset=self.preset),
+        }
+        if self.nerf_aug:
+            req["FilterViews"] = FilterViews(scene=self.scene, preset=self.preset)
+        if self.stage_config(self.STAGE).mu > 0:
+            req["FitNerf"] = FitNerf(scene=self.scene, preset=self.preset)
+        return req
+
+    def data(self):
+        ingest = frames(self.upstream_dir("IngestScene"))
+        real = training.images_from(ingest, np.array(ingest.select("train")))
+        syn = None
+        if "FilterViews" in self.upstream():
+            fv = frames(self.upstream_dir("FilterViews"))
+            if len(fv):
+                syn = training.images_from(fv, np.arange(len(fv)))
+        return ingest, real, syn
+
+    def nerf_model(self):
+        if "FitNerf" not in self.upstream():
+            return None
+        return nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
+
+    def config(self):
+        return {"regressor": self.regressor_config(), "train": self.stage_config(self.STAGE)}
+
+
+class TrainStage1(_RegressorStage):
+    """L_RC + adversarial feature alignment on a 2:1 real:rendered mix."""
+
+    CODE_VERSION = 1
+    STAGE = "stage1"
+
+    def requires(self):
+        return self.inputs()
+
+    def build(self, out_dir: Path) -> dict:
+        ingest, real, syn = self.data()
+        refs = (
+            dc.read_table(
+                self.upstream_dir("SelectReferenceViews") / "references.parquet", dc.REFERENCES
+            )
+            .column("frame_id")
+            .to_pylist()
+        )
+        train_ids = [ingest.frame_ids[i] for i in ingest.select("train")]
+        model = training.make_model(
+            real,
+            np.array([train_ids.index(r) for r in refs]),
+            self.regressor_config(),
+            self.torch_device,
+        )
+        rows = training.train(
+            model,
+            real,
+            syn,
+            self.stage_config("stage1"),
+            self.torch_device,
+            seed=seed_of(self.version()),
+            nerf=self.nerf_model(),
+        )
+        model.save(out_dir / "regressor.pt")
+        write_log(rows, out_dir / "train_log.parquet")
+        return {
+            "loss_rc": last(rows, "loss_rc"),
+            "dir_err_deg": last(rows, "dir_err_deg"),
+            "synthetic_views": 0 if syn is None else len(syn.images),
+        }
+
+
+class TrainStage2(_RegressorStage):
+    """Stage 1's objective plus mu L_R through the frozen NeRF, at a lower learning rate."""
+
+    CODE_VERSION = 1
+    STAGE = "stage2"
+
+    def requires(self):
+        return {**self.inputs(), "TrainStage1": self.clone(TrainStage1)}
+
+    def build(self, out_dir: Path) -> dict:
+        cfg = self.stage_config("stage2")
+        src = self.upstream_dir("TrainStage1") / "regressor.pt"
+        if cfg.steps == 0:
+            shutil.copy(src, out_dir / "regressor.pt")
+            write_log([], out_dir / "train_log.parquet")
+            return {"steps": 0}
+        _, real, syn = self.data()
+        model = regressor.RayRegressor.load(src, self.torch_device)
+        rows = training.train(
+            model,
+            real,
+            syn,
+            cfg,
+            self.torch_device,
+            seed=seed_of(self.version()),
+            nerf=self.nerf_model(),
+        )
+        model.save(out_dir / "regressor.pt")
+        write_log(rows, out_dir / "train_log.parquet")
+        return {
+            "loss_rc": last(rows, "loss_rc"),
+            "loss_r": last(rows, "loss_r"),
+            "dir_err_deg": last(rows, "dir_err_deg"),
+            "steps": cfg.steps,
+        }
