@@ -191,7 +191,19 @@ def rotation_from_directions(
 
 def ray_distance(centre_H3: np.ndarray, d_N3: np.ndarray, m_N3: np.ndarray) -> np.ndarray:
     """Distance of each hypothesis centre (H, 3) to each ray (N): ||c x d - m||. Shape (H, N)."""
-    return np.linalg.norm(np.cross(centre_H3[:, None, :], d_N3[None]) - m_N3[None], axis=-1)
+    c, d = centre_H3[:, None, :], d_N3[None]
+    r = (
+        np.stack(
+            [
+                c[..., 1] * d[..., 2] - c[..., 2] * d[..., 1],
+                c[..., 2] * d[..., 0] - c[..., 0] * d[..., 2],
+                c[..., 0] * d[..., 1] - c[..., 1] * d[..., 0],
+            ],
+            -1,
+        )
+        - m_N3[None]
+    )
+    return np.sqrt((r * r).sum(-1))
 
 
 @dataclass(frozen=True)
@@ -255,7 +267,7 @@ def solve_pose(
     idx = _sample_pairs(rng, wd, H)
     Rs = rotation_from_directions(cam_dirs_N3[idx], d[idx])
     cos_thr = np.cos(np.deg2rad(config.angle_threshold_deg))
-    cosang = np.einsum("hij,nj,ni->hn", Rs, cam_dirs_N3, d)
+    cosang = ((Rs @ cam_dirs_N3.T) * d.T[None]).sum(1)  # (H, N); matmul beats einsum here
     best = np.argmax(((cosang > cos_thr) * wd).sum(1))
     R = Rs[best]
     for _ in range(config.refine_iterations):

@@ -551,7 +551,7 @@ def fit(
         if step % config.log_every == 0 or step == config.steps:
             el = time.time() - t0
             rows += [
-                dict(step=step, seconds=el, metric="loss", value=float(loss)),
+                dict(step=step, seconds=el, metric="loss", value=float(loss.detach())),
                 dict(
                     step=step,
                     seconds=el,
@@ -560,7 +560,7 @@ def fit(
                 ),
             ]
             msg = (
-                f"nerf step {step}/{config.steps} loss {float(loss):.4f} "
+                f"nerf step {step}/{config.steps} loss {float(loss.detach()):.4f} "
                 f"train PSNR {rows[-1]['value']:.2f}"
             )
             if eval_batch is not None:

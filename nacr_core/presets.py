@@ -15,7 +15,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "nerf": {"steps": 2500, "rays_per_batch": 1024},
         "novel_views": {"synthetic_proportion": 0.5},
         "regressor": {"patch": 8, "width": 96},
-        "stage1": {"steps": 2500, "lr": 1e-3},
+        "stage1": {"steps": 2500, "lr": 5e-4},
         # The paper's 1e-6 moves nothing in a few hundred CPU steps; 2e-5 does.
         "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1},
     },

@@ -78,15 +78,19 @@ class CnnBackbone(nn.Module):
             layers.append(_block(c_in, c, 2))
             c_in = c
         self.stem = nn.Sequential(*layers)
-        self.frozen = nn.Identity()
         # The trainable "last blocks" that the adversarial loss adapts.
         self.last = nn.Sequential(_block(c_in, width, 1), nn.Conv2d(width, width, 1))
         self.global_mlp = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, width))
 
     def forward(self, img_B3HW):
-        f = self.last(self.stem(img_B3HW))
-        tokens = f.flatten(2).transpose(1, 2)  # (B, N, D) row-major patches
-        return tokens, self.global_mlp(tokens.mean(1))
+        """Tokens (B, N, D) row-major, global token (B, D), and the early features that the
+        adversarial branch re-runs through `last` with gradients stopped."""
+        early = self.stem(img_B3HW)
+        tokens = self.adapt(early)
+        return tokens, self.global_mlp(tokens.mean(1)), early
+
+    def adapt(self, early_BCHW):
+        return self.last(early_BCHW).flatten(2).transpose(1, 2)
 
 
 class Decoder(nn.Module):
@@ -118,7 +122,9 @@ class Decoder(nn.Module):
         o = self.out((a * h).sum(1))
         d = F.normalize(o[:, :3], dim=-1)
         if self.confidence:
-            conf = F.softplus(o[:, 6:8]) + 1e-3
+            # c >= 1 (as DA3): a confidence that could shrink towards 0 would also shrink the
+            # gradient of badly predicted rays and stall early training.
+            conf = 1 + F.softplus(o[:, 6:8])
         else:
             conf = torch.ones_like(o[:, 6:8])
         return d, o[:, 3:6], conf[:, 0], conf[:, 1]
@@ -153,11 +159,11 @@ class RayRegressor(nn.Module):
         return self.backbone(img_B3HW)
 
     def features(self, img_B3HW):
-        """Per-patch decoder inputs (B, N, C), the patch tokens (B, N, D) and patch uv."""
+        """Per-patch decoder inputs (B, N, C), the early backbone features and patch uv."""
         B, _, H, W = img_B3HW.shape
         p = self.config.patch
         nv, nu = H // p, W // p
-        tok, glob = self.tokens(img_B3HW[:, :, : nv * p, : nu * p])
+        tok, glob, early = self.tokens(img_B3HW[:, :, : nv * p, : nu * p])
         parts = [tok, glob[:, None].expand(-1, tok.shape[1], -1)]
         if self.config.references:
             ref_img = self.ref_images
@@ -165,7 +171,7 @@ class RayRegressor(nn.Module):
                 ref_img = F.interpolate(
                     ref_img, size=(nv * p, nu * p), mode="bilinear", align_corners=False
                 )
-            ref_tok, _ = self.tokens(ref_img)  # (R, N, D)
+            ref_tok, _, _ = self.tokens(ref_img)  # (R, N, D)
             parts.append(ref_tok.transpose(0, 1).reshape(1, tok.shape[1], -1).expand(B, -1, -1))
         uv = torch.as_tensor(
             geo.patch_centres(nu * p, nv * p, p), dtype=img_B3HW.dtype, device=img_B3HW.device
@@ -173,7 +179,14 @@ class RayRegressor(nn.Module):
         parts.append(
             location_features(uv, (W, H), self.config.pos_frequencies)[None].expand(B, -1, -1)
         )
-        return torch.cat(parts, -1), tok, uv
+        return torch.cat(parts, -1), early, uv
+
+    def adversarial_logits(self, early_BCHW, pick_P):
+        """Discriminator logits of the picked patches. Only the backbone's trainable last
+        blocks (through a gradient reversal) and the discriminator receive its gradient."""
+        tok = self.backbone.adapt(early_BCHW.detach())
+        tok = tok.reshape(-1, tok.shape[-1])[pick_P]
+        return self.discriminator(GradReverse.apply(tok))[:, 0]
 
     def decode(self, x_PC):
         """Normalised-frame rays of patch features: d, m (normalised), c_d, c_m."""

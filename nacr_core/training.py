@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry as geo
-from .regressor import GradReverse, RayRegressor, RegressorConfig, image_tensor
+from .regressor import RayRegressor, RegressorConfig, image_tensor
 
 log = logging.getLogger("nacr")
 
@@ -31,7 +31,7 @@ log = logging.getLogger("nacr")
 class TrainConfig:
     steps: int = 1500
     """Optimisation steps of this stage."""
-    lr: float = 1e-3
+    lr: float = 5e-4
     """AdamW learning rate (cosine-decayed to 1% over the stage)."""
     weight_decay: float = 0.01
     """AdamW weight decay."""
@@ -126,7 +126,10 @@ def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
     return res
 
 
-def make_model(real: TrainingImages, ref_idx: np.ndarray, config: RegressorConfig, device):
+def make_model(
+    real: TrainingImages, ref_idx: np.ndarray, config: RegressorConfig, device, seed: int = 0
+):
+    torch.manual_seed(seed)  # initial weights are part of what the artifact version fixes
     centre = real.centres.mean(0)
     scale = max(np.linalg.norm(real.centres - centre, axis=1).max(), 1e-6)
     model = RayRegressor(config, centre, scale).to(device)
@@ -178,7 +181,7 @@ def train(
         K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
-        x, tok, uv = model.features(batch)
+        x, early, uv = model.features(batch)
         B, N, C = x.shape
         d_gt, m_gt = gt_rays(model, K, R, c, uv)
         pick = torch.as_tensor(
@@ -191,10 +194,10 @@ def train(
             d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha
         )
         loss = config.beta * l_rc
-        terms = {"loss_rc": float(l_rc)}
+        terms = {"loss_rc": float(l_rc.detach())}
         if config.gamma > 0 and len(sets) > 1:
             y = torch.as_tensor(labels, dtype=torch.float32, device=device)[b_idx]
-            logits = model.discriminator(GradReverse.apply(tok.reshape(B * N, -1)[pick]))[:, 0]
+            logits = model.adversarial_logits(early, pick)
             l_adv = (torch.sigmoid(logits) - y).abs().mean()
             loss = loss + config.gamma * l_adv
             terms["loss_adv"] = float(l_adv)

@@ -27,6 +27,12 @@ import luigi
 from data_contracts import ContractError, read_manifest, validate_manifest
 
 log = logging.getLogger("nacr")
+if not log.handlers:  # progress lines of long stages reach the terminal under luigi
+    _h = logging.StreamHandler()
+    _h.setFormatter(logging.Formatter("%(asctime)s nacr: %(message)s", "%H:%M:%S"))
+    log.addHandler(_h)
+    log.setLevel(logging.INFO)
+    log.propagate = False
 
 PACKAGES = ("torch", "numpy", "pyarrow", "luigi", "pycolmap", "opencv-python-headless")
 

@@ -1,0 +1,1 @@
+"""Benchmarks (speed, memory, accuracy); not run by the test suite."""

@@ -1,0 +1,56 @@
+"""Metrics against a hand computation, and the report."""
+
+import numpy as np
+
+from nacr_core import geometry as geo
+from nacr_core import metrics
+
+
+def test_summary_matches_hand_computation():
+    R_gt = [np.eye(3)] * 4
+    c_gt = [np.zeros(3)] * 4
+    R_est = [geo.rotation_from_axis_angle([0, 0, np.deg2rad(a)]) for a in (1.0, 3.0, 6.0)]
+    R_est.append(None)  # a failed query
+    c_est = [np.array([0.01, 0, 0]), np.array([0, 0.04, 0]), np.array([0, 0, 0.2]), None]
+    e = metrics.pose_errors(["a", "b", "c", "d"], R_est, c_est, R_gt, c_gt)
+    assert np.allclose(e.rot_deg[:3], [1, 3, 6]) and np.isnan(e.rot_deg[3])
+    s = metrics.summarise(e, scale=2.0, metric=True, seconds_per_query=0.5)
+    # sorted rot: 1, 3, 6, inf -> median 4.5; trans: 0.01, 0.04, 0.2, inf -> 0.12
+    assert np.isclose(s["median_rot_deg"], 4.5)
+    assert np.isclose(s["median_trans"], 0.12)
+    assert np.isclose(s["median_trans_rel"], 0.06)
+    assert s["recall_5cm_5deg"] == 0.5  # a and b
+    assert s["recall_10cm_5deg"] == 0.5
+    assert s["recall_50cm_5deg"] == 0.5  # c fails the 5 deg bound
+    assert s["recall_2pct_2deg"] == 0.25  # a: 0.5% and 1 deg
+    assert s["recall_5pct_5deg"] == 0.5
+    assert s["queries"] == 4 and s["seconds_per_query"] == 0.5
+    assert "recall_5cm_5deg" not in metrics.summarise(e, 2.0, False, 0.5)
+
+
+def test_report_is_written_and_names_every_query(tmp_path):
+    ids = [f"query-{i}" for i in range(5)]
+    e = metrics.PoseErrors(ids, np.arange(5.0), np.arange(5.0) / 10)
+    m = metrics.summarise(e, 1.0, False, 0.1)
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    path = tmp_path / "report.html"
+    metrics.write_report(
+        path,
+        "demo",
+        {"crr": m, "npr": m},
+        {"crr": e, "npr": e},
+        {"ground truth": np.zeros((5, 3)), "crr": np.ones((5, 3))},
+        np.random.default_rng(0).normal(size=(10, 3)),
+        [("query-0", rgb, rgb)],
+        [
+            {
+                "stage": "FitNerf",
+                "version": "abc",
+                "duration_s": 1.0,
+                "figures": {"heldout_psnr": 21.0},
+            }
+        ],
+    )
+    text = path.read_text()
+    assert all(q in text for q in ids)
+    assert "heldout_psnr" in text and "<svg" in text and "data:image/png;base64" in text

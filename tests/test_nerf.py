@@ -1,0 +1,135 @@
+"""Scene NeRF: fitting beats a baseline, gradients match finite differences, contraction."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from nacr_core import geometry as geo
+from nacr_core import nerf
+from nacr_core.demo import look_at
+
+SPHERES = [
+    ((0.0, 0.0, 0.0), 0.5, (0.9, 0.2, 0.1)),
+    ((0.6, 0.3, 0.2), 0.3, (0.1, 0.8, 0.3)),
+    ((-0.5, -0.4, 0.3), 0.25, (0.2, 0.3, 0.9)),
+]
+BACKGROUND = np.array([0.15, 0.15, 0.15])
+
+TINY = nerf.NerfConfig(
+    levels=6,
+    log2_table_size=12,
+    max_resolution=128,
+    hidden=32,
+    proposal_levels=3,
+    proposal_log2_table_size=10,
+    proposal_max_resolution=(64, 128),
+    proposal_samples=(24, 12),
+    nerf_samples=12,
+    steps=400,
+    rays_per_batch=512,
+    log_every=100,
+    eval_rays=512,
+)
+
+
+def sphere_image(K, R, c, w, h):
+    o, d = nerf.pixel_rays(K, R, c, w, h)
+    best = np.full(len(d), np.inf)
+    col = np.tile(BACKGROUND, (len(d), 1))
+    for centre, r, colour in SPHERES:
+        oc = o - centre
+        b = (oc * d).sum(1)
+        disc = b * b - (oc * oc).sum(1) + r * r
+        t = -b - np.sqrt(np.maximum(disc, 0))
+        hit = (disc > 0) & (t > 0) & (t < best)
+        best[hit] = t[hit]
+        col[hit] = colour
+    return (col.reshape(h, w, 3) * 255).round().astype(np.uint8)
+
+
+def ring_views(n, phase=0.0, w=32, h=24):
+    K = geo.intrinsics_matrix(30, 30, w / 2, h / 2)
+    views = nerf.TrainingViews([], [], [], [], [])
+    for i in range(n):
+        a = 2 * np.pi * i / n + phase
+        c = np.array([2.5 * np.cos(a), 2.5 * np.sin(a), 0.6 * np.sin(3 * a)])
+        R = look_at(c, np.zeros(3))
+        views.images.append(sphere_image(K, R, c, w, h))
+        views.K.append(K)
+        views.R_world_from_cam.append(R)
+        views.centres.append(c)
+        views.appearance_ids.append(i)
+    return views
+
+
+def test_fit_beats_constant_colour_on_held_out_views():
+    train, test = ring_views(16), ring_views(4, phase=0.3)
+    model, rows = nerf.fit(train, TINY, seed=0)
+    psnrs, base = [], []
+    mean_colour = np.mean([im.reshape(-1, 3).mean(0) for im in train.images], 0) / 255
+    for K, R, c, img in zip(test.K, test.R_world_from_cam, test.centres, test.images):
+        rgb, depth, acc = model.render_image(K, R, c, 32, 24)
+        psnrs.append(nerf.psnr(rgb, img / 255))
+        base.append(nerf.psnr(np.broadcast_to(mean_colour, rgb.shape), img / 255))
+    assert np.mean(psnrs) > np.mean(base) + 5, (psnrs, base)
+    losses = [r["value"] for r in rows if r["metric"] == "loss"]
+    assert losses[-1] < losses[0]
+
+
+def test_render_gradient_matches_finite_differences():
+    torch.manual_seed(0)
+    model = nerf.SceneNerf(dataclasses.replace(TINY, log2_table_size=10), 2).double()
+    with torch.no_grad():  # a non-trivial field
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    o = torch.tensor([[0.05, -0.1, -1.2]], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor([[0.1, 0.05, 1.0]], dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        t, _, _, _ = model.sample(o, torch.nn.functional.normalize(d, dim=-1), jitter=False)
+
+    def f(o_, d_):
+        rgb, depth, _ = model.render(o_, d_, appearance=0, t_RS1=t)
+        return rgb.sum() + 0.1 * depth.sum()
+
+    f(o, d).backward()
+    eps = 1e-6
+    for x, g in ((o, o.grad), (d, d.grad)):
+        num = torch.zeros(3, dtype=torch.float64)
+        for k in range(3):
+            e = torch.zeros_like(x)
+            e[0, k] = eps
+            with torch.no_grad():
+                if x is o:
+                    num[k] = (f(o + e, d) - f(o - e, d)) / (2 * eps)
+                else:
+                    num[k] = (f(o, d + e) - f(o, d - e)) / (2 * eps)
+        assert torch.allclose(g[0], num, rtol=1e-4, atol=1e-7), (g, num)
+        assert g.abs().max() > 1e-4  # the gradient is not trivially zero
+
+
+def test_contraction():
+    x = torch.randn(1000, 3)
+    x = x / x.norm(dim=1, keepdim=True) * torch.rand(1000, 1)  # inside the unit ball
+    assert torch.equal(nerf.contract(x), x)
+    far = torch.randn(1000, 3) * 1e4
+    y = nerf.contract(far)
+    assert (y.norm(dim=1) < 2).all() and (y.norm(dim=1) > 1.9).all()
+    assert torch.allclose(
+        torch.nn.functional.normalize(y, dim=1),
+        torch.nn.functional.normalize(far, dim=1),
+        atol=1e-6,
+    )
+
+
+def test_save_load_renders_identically(tmp_path):
+    model = nerf.SceneNerf(TINY, 3, centre_3=(1.0, 2.0, 3.0), scale=0.5)
+    model.save(tmp_path / "n.pt")
+    back = nerf.SceneNerf.load(tmp_path / "n.pt")
+    K = geo.intrinsics_matrix(20, 20, 8, 6)
+    a = model.eval().render_image(K, np.eye(3), np.array([1.0, 2.0, 1.0]), 16, 12)
+    b = back.render_image(K, np.eye(3), np.array([1.0, 2.0, 1.0]), 16, 12)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    assert float(back.scale) == pytest.approx(0.5)

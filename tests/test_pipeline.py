@@ -1,0 +1,73 @@
+"""The whole DAG on the demo scene at the seconds-scale `tiny` preset."""
+
+import json
+
+import luigi
+
+import data_contracts as dc
+import pipeline
+
+STAGES = [
+    "IngestScene",
+    "FitNerf",
+    "RenderViews",
+    "FilterViews",
+    "SelectReferenceViews",
+    "TrainStage1",
+    "TrainStage2",
+    "LocalizeQueries",
+    "RefinePoses",
+    "EvaluateScene",
+]
+
+
+def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
+    _, art = roots
+    task = pipeline.EvaluateScene(scene="demo")
+    assert luigi.build([task], local_scheduler=True, log_level="WARNING")
+    for stage in STAGES:
+        latest = art / "demo" / stage / "latest"
+        assert (latest / "manifest.json").is_file(), stage
+    m = json.loads((task.artifact_dir / "metrics.json").read_text())
+    for method in ("crr", "npr"):
+        assert m[method]["queries"] == 4
+        for k in (
+            "median_rot_deg",
+            "median_trans",
+            "median_trans_rel",
+            "recall_2pct_2deg",
+            "recall_5pct_5deg",
+            "recall_5cm_5deg",
+            "seconds_per_query",
+        ):
+            assert k in m[method]
+    rays = dc.read_table(art / "demo/LocalizeQueries/latest/rays.parquet", dc.RAYS)
+    assert rays.num_rows == 4 * (64 // 8) * (48 // 8)
+    q = dc.read_table(art / "demo/FilterViews/latest/quality.parquet", dc.QUALITY)
+    kept = dc.read_table(art / "demo/FilterViews/latest/frames.parquet", dc.FRAMES)
+    assert kept.num_rows == sum(q.column("kept").to_pylist())
+    assert set(kept.column("split").to_pylist()) <= {"synthetic"}
+    report = (task.artifact_dir / "report.html").read_text()
+    frames = dc.read_table(art / "demo/IngestScene/latest/frames.parquet", dc.FRAMES)
+    queries = [
+        f
+        for f, s in zip(frames.column("frame_id").to_pylist(), frames.column("split").to_pylist())
+        if s == "test"
+    ]
+    assert all(qid in report for qid in queries)
+
+    before = {p: p.stat().st_mtime_ns for p in art.rglob("manifest.json")}
+    luigi.task_register.Register.clear_instance_cache()
+    assert luigi.build(
+        [pipeline.EvaluateScene(scene="demo")], local_scheduler=True, log_level="WARNING"
+    )
+    after = {p: p.stat().st_mtime_ns for p in art.rglob("manifest.json")}
+    assert before == after  # nothing re-ran
+
+
+def test_ablation_switch_rekeys_training_only(roots):
+    base = pipeline.TrainStage2(scene="demo")
+    ablated = pipeline.TrainStage2(scene="demo", nerf_aug=False)
+    assert base.version() != ablated.version()
+    assert "FilterViews" not in ablated.upstream()
+    assert base.upstream()["IngestScene"].version() == ablated.upstream()["IngestScene"].version()

@@ -1,0 +1,72 @@
+"""BRISQUE and the novel-view sampling rule."""
+
+import cv2
+import numpy as np
+import pytest
+
+from nacr_core import geometry as geo
+from nacr_core import novel_views, quality
+from tests.conftest import shared_scene
+
+
+def natural_image():
+    path = shared_scene("fox") / "images" / "0001.jpg"
+    img = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+    return cv2.resize(img, (270, 480), interpolation=cv2.INTER_AREA)
+
+
+def test_brisque_ranks_sharp_better_than_blurred_and_noised():
+    img = natural_image()
+    blurred = cv2.GaussianBlur(img, (0, 0), 3)
+    noised = np.clip(img + np.random.default_rng(0).normal(0, 25, img.shape), 0, 255)
+    s, b, n = (quality.brisque(x.astype(np.uint8)) for x in (img, blurred, noised))
+    assert s < 20 and s < b - 20 and s < n - 20
+
+
+def test_brisque_matches_the_reference_package():
+    """Same features as the `brisque` package's own code (called around its numpy>=2 bug),
+    same SVR output."""
+    pytest.importorskip("skimage")
+    from brisque import BRISQUE
+    from skimage.color import rgb2gray
+
+    img = natural_image()
+    ref = BRISQUE(url=False)
+    g = rgb2gray(img)
+    half = cv2.resize(g, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_CUBIC)
+    feats = [
+        float(np.ravel(v)[0])
+        for v in (
+            *ref.calculate_brisque_features(g, 7, 7 / 6),
+            *ref.calculate_brisque_features(half, 7, 7 / 6),
+        )
+    ]
+    ours = quality.features(img)
+    assert np.allclose(ours, feats, atol=2e-3)
+    assert quality.brisque(img) == pytest.approx(
+        ref.calculate_image_quality_score(np.array(feats)), abs=0.1
+    )
+
+
+def test_novel_poses_stay_inside_the_bounds():
+    rng = np.random.default_rng(0)
+    R = np.array([geo.rotation_from_axis_angle(rng.normal(size=3) * 0.3) for _ in range(20)])
+    c = rng.uniform(-1, 1, (20, 3))
+    cfg = novel_views.NovelViewConfig(translation_scale=0.2, rotation_scale=0.5)
+    b = novel_views.bounds(R, c, cfg)
+    assert b.delta_t == pytest.approx(0.2 * (c.max(0) - c.min(0)).max())
+    moved, turned = [], []
+    for _ in range(500):
+        i, Rn, cn = novel_views.sample_pose(rng, R, c, b)
+        moved.append(np.linalg.norm(cn - c[i]))
+        turned.append(geo.rotation_error_deg(Rn, R[i]))
+    assert max(moved) < b.delta_t and max(turned) < b.delta_r_deg
+    assert max(moved) > 0.9 * b.delta_t and max(turned) > 0.9 * b.delta_r_deg  # spans them
+
+
+def test_effective_threshold():
+    cfg = quality.QualityConfig()
+    assert novel_views.effective_threshold(cfg, [10, 20, 30]) == 50
+    assert novel_views.effective_threshold(cfg, [60] * 10) == pytest.approx(60)
+    strict = quality.QualityConfig(adapt_to_real=False)
+    assert novel_views.effective_threshold(strict, [60] * 10) == 50
