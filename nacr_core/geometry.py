@@ -190,20 +190,18 @@ def rotation_from_directions(
 
 
 def ray_distance(centre_H3: np.ndarray, d_N3: np.ndarray, m_N3: np.ndarray) -> np.ndarray:
-    """Distance of each hypothesis centre (H, 3) to each ray (N): ||c x d - m||. Shape (H, N)."""
-    c, d = centre_H3[:, None, :], d_N3[None]
-    r = (
-        np.stack(
-            [
-                c[..., 1] * d[..., 2] - c[..., 2] * d[..., 1],
-                c[..., 2] * d[..., 0] - c[..., 0] * d[..., 2],
-                c[..., 0] * d[..., 1] - c[..., 1] * d[..., 0],
-            ],
-            -1,
-        )
-        - m_N3[None]
+    """Distance of each hypothesis centre (H, 3) to each ray (N): ||c x d - m||. Shape (H, N).
+
+    For unit d, ||c x d - m||^2 = |c|^2 - (c.d)^2 - 2 c.(d x m) + |m|^2: two matrix products.
+    """
+    cd = centre_H3 @ d_N3.T
+    sq = (
+        (centre_H3**2).sum(1)[:, None]
+        - cd**2
+        - 2 * centre_H3 @ np.cross(d_N3, m_N3).T
+        + (m_N3**2).sum(1)[None]
     )
-    return np.sqrt((r * r).sum(-1))
+    return np.sqrt(np.maximum(sq, 0))
 
 
 @dataclass(frozen=True)
@@ -267,7 +265,8 @@ def solve_pose(
     idx = _sample_pairs(rng, wd, H)
     Rs = rotation_from_directions(cam_dirs_N3[idx], d[idx])
     cos_thr = np.cos(np.deg2rad(config.angle_threshold_deg))
-    cosang = ((Rs @ cam_dirs_N3.T) * d.T[None]).sum(1)  # (H, N); matmul beats einsum here
+    # cos(angle) = d^T R u = <vec(R), vec(d u^T)>: one (H, 9) x (9, N) product
+    cosang = Rs.reshape(H, 9) @ (d[:, :, None] * cam_dirs_N3[:, None, :]).reshape(-1, 9).T
     best = np.argmax(((cosang > cos_thr) * wd).sum(1))
     R = Rs[best]
     for _ in range(config.refine_iterations):
