@@ -200,7 +200,7 @@ def train(
             logits = model.adversarial_logits(early, pick)
             l_adv = (torch.sigmoid(logits) - y).abs().mean()
             loss = loss + config.gamma * l_adv
-            terms["loss_adv"] = float(l_adv)
+            terms["loss_adv"] = float(l_adv.detach())
         if config.mu > 0:
             k = min(config.render_patches, len(pick))
             o, dirs, du, dv = patch_subrays(
@@ -217,7 +217,7 @@ def train(
             target = sample_patch_colours(batch * 0.25 + 0.45, b_idx[:k], uv[n_idx[:k]], du, dv)
             l_r = ((rgb.reshape(k, -1, 3) - target) ** 2).sum(-1).mean()
             loss = loss + config.mu * l_r
-            terms["loss_r"] = float(l_r)
+            terms["loss_r"] = float(l_r.detach())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 10.0)

@@ -9,8 +9,10 @@ renames it into place as its last step, so a crash never leaves a directory that
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as dt
+import fcntl
 import hashlib
 import json
 import logging
@@ -179,9 +181,26 @@ class ArtifactTask(luigi.Task):
         raise NotImplementedError
 
     def run(self):
-        self.stage_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.stage_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OSError(f"{self.stage_dir}: cannot create the artifact directory ({e})") from e
+        # One builder per stage and scene at a time: a second run (cron firing again) waits
+        # here, then finds the version complete instead of building it twice.
+        with stage_lock(self.stage_dir):
+            if (self.artifact_dir / "manifest.json").is_file() and not verify_artifact(
+                self.artifact_dir
+            ):
+                log.info("%s: completed by another run meanwhile", self.artifact_dir)
+                return
+            self._build_and_commit()
+
+    def _build_and_commit(self):
         tmp = self.stage_dir / f".tmp-{self.version()}-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir()
+        try:
+            tmp.mkdir()
+        except OSError as e:
+            raise OSError(f"{tmp}: cannot write to the artifact root ({e})") from e
         started, t0 = dt.datetime.now(dt.UTC), time.time()
         log.info(
             "%s[%s] %s: building into %s", self.get_task_family(), self.scene, self.version(), tmp
@@ -228,6 +247,17 @@ class ArtifactTask(luigi.Task):
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def stage_lock(stage_dir: Path):
+    """An exclusive advisory lock (flock) on <stage_dir>/.lock; released if the holder dies."""
+    with open(stage_dir / ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def set_latest(stage_dir: Path, version: str) -> None:

@@ -50,7 +50,7 @@ def test_failure_leaves_nothing_complete_and_rerun_succeeds(roots):
     assert not run(t)
     stage = t.stage_dir
     assert not t.complete()
-    assert [p.name for p in stage.iterdir()] == []  # no temp dir, no version, no latest
+    assert [p.name for p in stage.iterdir() if p.name != ".lock"] == []  # no temp, version, latest
     luigi.task_register.Register.clear_instance_cache()
     t2 = Derived(scene="s")
     assert t2.version() == t.version()  # fail is operational

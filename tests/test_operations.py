@@ -1,0 +1,244 @@
+"""Operations: remapping, concurrency, SIGKILL resume, retention, luigid, inspection."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import luigi
+
+import pipeline
+from nacr_core import demo
+from pipeline import gc as retention
+from pipeline import inspect as inspection
+from pipeline.artifacts import latest, versions
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_DEMO = demo.DemoConfig(width=64, height=48, frames_per_sequence=10, query_frames=4)
+
+
+def manifests(root: Path) -> dict[Path, int]:
+    return {p: p.stat().st_mtime_ns for p in root.rglob("manifest.json")}
+
+
+def luigi_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "luigi", "--module", "pipeline", *args]
+
+
+def env_for(data: Path, art: Path, **extra) -> dict:
+    return {
+        **os.environ,
+        "NACR_DATA_ROOT": str(data),
+        "NACR_ARTIFACT_ROOT": str(art),
+        "NACR_PRESET": "tiny",
+        "PYTHONUNBUFFERED": "1",
+        **extra,
+    }
+
+
+def test_remap_runs_nothing_when_unchanged_and_only_the_changed_scene(roots):
+    data, art = roots
+    demo.generate(data / "a", TINY_DEMO)
+    demo.generate(data / "b", TINY_DEMO)
+    assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
+    first = manifests(art)
+    assert len(first) == 2 * 10
+    luigi.task_register.Register.clear_instance_cache()
+    assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
+    assert manifests(art) == first  # no task ran
+    img = sorted((data / "b" / "train" / "rgb").iterdir())[0]
+    os.utime(img, ns=(time.time_ns(), time.time_ns()))
+    luigi.task_register.Register.clear_instance_cache()
+    assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
+    after = manifests(art)
+    assert {p: t for p, t in after.items() if p in first} == first  # old versions untouched
+    new = [p for p in after if p not in first]
+    assert len(new) == 10 and all(p.parts[-4] == "b" for p in new)
+    assert len(versions(art / "b", "IngestScene")) == 2  # the old version stays readable
+
+
+def test_two_concurrent_runs_build_each_stage_once(roots):
+    data, art = roots
+    env = env_for(data, art)
+    procs = [
+        subprocess.Popen(
+            luigi_cmd(task, "--scene", "demo"),
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for task in ("EvaluateScene", "MapScene")
+    ]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    for stage_dir in (art / "demo").iterdir():
+        vs = versions(art / "demo", stage_dir.name)
+        assert [v.status for v in vs] == ["complete"], (stage_dir, vs)
+        assert not [p for p in stage_dir.iterdir() if p.name.startswith(".tmp")]
+
+
+def test_sigkill_mid_stage_then_resume(roots):
+    data, art = roots
+    env = env_for(data, art)
+    p = subprocess.Popen(
+        luigi_cmd("EvaluateScene", "--scene", "demo"),
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.time() + 300
+    stage = art / "demo" / "TrainStage1"
+    while time.time() < deadline and not (
+        stage.is_dir() and any(q.name.startswith(".tmp") for q in stage.iterdir())
+    ):
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    before = manifests(art)
+    done = {q.parts[-3] for q in before}
+    assert "FitNerf" in done and "TrainStage1" not in done
+    assert [v.status for v in versions(art / "demo", "TrainStage1")] == ["failed"]
+    r = subprocess.run(
+        luigi_cmd("EvaluateScene", "--scene", "demo"),
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    after = manifests(art)
+    assert {q: t for q, t in after.items() if q in before} == before  # not redone
+    assert len(after) == 10
+    # the resumed chain has the versions an uninterrupted run computes
+    luigi.task_register.Register.clear_instance_cache()
+    assert latest(art / "demo", "EvaluateScene") == pipeline.EvaluateScene(scene="demo").version()
+
+
+def test_retention_keeps_exactly_what_latest_needs(roots):
+    data, art = roots
+    demo.generate(data / "demo", TINY_DEMO)
+    t1 = pipeline.TrainStage1(scene="demo")
+    assert luigi.build([t1], local_scheduler=True, log_level="WARNING")
+    old = {t.artifact_dir for t in _chain(t1)}
+    img = sorted((data / "demo" / "train" / "rgb").iterdir())[0]
+    os.utime(img, ns=(time.time_ns(), time.time_ns()))  # new data: every stage re-keys
+    luigi.task_register.Register.clear_instance_cache()
+    t2 = pipeline.TrainStage1(scene="demo")
+    assert luigi.build([t2], local_scheduler=True, log_level="WARNING")
+    (art / "demo" / "FitNerf" / ".tmp-deadbeef0000-1234").mkdir()  # an abandoned build
+    plan = retention.plan(art, keep=1)
+    new = {t.artifact_dir for t in _chain(t2)}
+    assert set(plan) - {art / "demo" / "FitNerf" / ".tmp-deadbeef0000-1234"} == old
+    assert retention.main(["--keep", "1", "--artifact-root", str(art), "--dry-run"]) == 0
+    assert all(p.exists() for p in plan)
+    retention.main(["--keep", "1", "--artifact-root", str(art)])
+    assert all(not p.exists() for p in plan) and all(p.exists() for p in new)
+    luigi.task_register.Register.clear_instance_cache()
+    assert pipeline.TrainStage1(scene="demo").complete()
+
+
+def _chain(task):
+    out, todo = [], [task]
+    while todo:
+        t = todo.pop()
+        out.append(t)
+        todo += list(t.upstream().values())
+    return out
+
+
+def test_inspect_finished_and_half_finished(roots):
+    data, art = roots
+    assert luigi.build([pipeline.FitNerf(scene="demo")], local_scheduler=True, log_level="WARNING")
+    (art / "demo" / "RenderViews" / ".tmp-0123456789ab-ffff").mkdir(parents=True)
+    buf = io.StringIO()
+    inspection.describe(art / "demo", None, out=buf)
+    text = buf.getvalue()
+    assert "FitNerf" in text and "IngestScene" in text and "complete" in text
+    assert "heldout_psnr=" in text
+    assert "RenderViews" in text and "failed" in text  # abandoned build, nobody holds the lock
+    buf = io.StringIO()
+    assert inspection.show_table(art / "demo", "IngestScene", "frames", 3, out=buf) == 0
+    assert "frame_id: string" in buf.getvalue() and "train/seq1-frame-000000" in buf.getvalue()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_central_scheduler_with_two_workers(roots, tmp_path):
+    data, art = roots
+    demo.generate(data / "a", TINY_DEMO)
+    demo.generate(data / "b", TINY_DEMO)
+    port = _free_port()
+    cfg = tmp_path / "central.cfg"
+    cfg.write_text(
+        (REPO / "luigi.cfg")
+        .read_text()
+        .replace("local_scheduler = true", "local_scheduler = false")
+    )
+    env = env_for(data, art, LUIGI_CONFIG_PATH=str(cfg))
+    server = subprocess.Popen(
+        [
+            str(Path(sys.executable).with_name("luigid")),
+            "--port",
+            str(port),
+            "--address",
+            "127.0.0.1",
+            "--state-path",
+            str(tmp_path / "state.pickle"),
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        for _ in range(100):
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        r = subprocess.run(
+            luigi_cmd(
+                "RemapScenes",
+                "--workers",
+                "2",
+                "--scheduler-host",
+                "127.0.0.1",
+                "--scheduler-port",
+                str(port),
+            ),
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert r.returncode == 0, r.stdout + r.stderr
+        # the central scheduler saw the tasks of both scenes through
+        url = f"http://127.0.0.1:{port}/api/task_list?data=" + urllib.parse.quote(
+            json.dumps({"status": "DONE", "upstream_status": "", "search": "EvaluateScene"})
+        )
+        done = json.loads(urllib.request.urlopen(url, timeout=10).read())["response"]
+        assert sorted(t["params"]["scene"] for t in done.values()) == ["a", "b"]
+        for scene in ("a", "b"):
+            assert latest(art / scene, "EvaluateScene") is not None
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
