@@ -56,9 +56,10 @@ class DemoConfig:
 def _texture_params(seed: int):
     rng = np.random.default_rng(seed)
     base = rng.uniform(0.25, 0.75, size=(N_SURFACES, 3))
-    freqs = rng.normal(size=(N_SURFACES, 6, 3)) * rng.uniform(1.5, 9.0, size=(N_SURFACES, 6, 1))
-    phases = rng.uniform(0, 2 * np.pi, size=(N_SURFACES, 6))
-    amps = rng.uniform(0.05, 0.2, size=(N_SURFACES, 6, 3))
+    # Wave lengths from a few metres down to ~10 cm: blobs at many scales for feature matching.
+    freqs = rng.normal(size=(N_SURFACES, 12, 3)) * np.geomspace(1.5, 40.0, 12)[None, :, None]
+    phases = rng.uniform(0, 2 * np.pi, size=(N_SURFACES, 12))
+    amps = rng.uniform(0.04, 0.14, size=(N_SURFACES, 12, 3))
     checker = rng.uniform(0.25, 0.6, size=N_SURFACES)
     return base, freqs, phases, amps, checker
 
@@ -67,7 +68,7 @@ def surface_colour(points_N3: np.ndarray, surface_N: np.ndarray, seed: int) -> n
     """Texture colour (RGB in [0, 1]) of surface `surface_N` at world points."""
     base, freqs, phases, amps, checker = _texture_params(seed)
     f, ph, a = freqs[surface_N], phases[surface_N], amps[surface_N]
-    waves = np.sin(np.einsum("nkj,nj->nk", f, points_N3) + ph)  # (N, 6)
+    waves = np.sin(np.einsum("nkj,nj->nk", f, points_N3) + ph)  # (N, 12)
     col = base[surface_N] + np.einsum("nk,nkc->nc", waves, a)
     cells = np.floor(points_N3 / checker[surface_N, None]).sum(1)
     col = col * np.where(cells % 2 == 0, 1.0, 0.7)[:, None]
@@ -202,3 +203,19 @@ def generate(root: Path, config: DemoConfig) -> Path:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return root
+
+
+class AnalyticRenderer:
+    """The demo room as an exact renderer with the NeRF's `render_image` interface (RGB,
+    depth along the unit ray, accumulation), for checking NPR against known geometry."""
+
+    def __init__(self, seed: int = 0, gain_3=(1.0, 1.0, 1.0)):
+        self.seed, self.gain = seed, gain_3
+
+    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None):
+        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+        d = geo.cam_directions(np.stack([u.ravel(), v.ravel()], 1), K_33) @ R_wfc_33.T
+        o = np.broadcast_to(centre_3, d.shape)
+        t, surf = cast(o, d)
+        rgb = np.clip(surface_colour(o + t[:, None] * d, surf, self.seed) * self.gain, 0, 1)
+        return (rgb.reshape(height, width, 3), t.reshape(height, width), np.ones((height, width)))

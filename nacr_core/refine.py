@@ -105,17 +105,26 @@ def refine(
         if n_matches < config.min_inliers:
             note = f"{n_matches} matches (< {config.min_inliers})"
             break
-        iu = np.clip(r_uv[:, 0].astype(int), 0, w - 1)
-        iv = np.clip(r_uv[:, 1].astype(int), 0, h - 1)
-        z = depth[iv, iu]
-        good = np.isfinite(z) & (z > 0) & (acc[iv, iu] >= config.min_accumulation)
+        # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
+        mx, my = (r_uv[:, 0] - 0.5).astype(np.float32), (r_uv[:, 1] - 0.5).astype(np.float32)
+        z = (
+            cv2.remap(
+                depth.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            )
+            .ravel()
+            .astype(np.float64)
+        )
+        a = cv2.remap(
+            acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+        ).ravel()
+        good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
         if good.sum() < config.min_inliers:
             note = f"{int(good.sum())} matches with reliable depth (< {config.min_inliers})"
             break
         rays = geo.cam_directions(r_uv[good], K_33) @ R.T
         X = c + rays * z[good, None]
         res = pnp(q_uv[good], X, K_33, w, h, config.max_error_px)
-        if res is None or res[2] < config.min_inliers or res[2] <= best_inl:
+        if res is None or res[2] < config.min_inliers or res[2] < best_inl:
             if res is None or res[2] < config.min_inliers:
                 note = f"PnP found {0 if res is None else res[2]} inliers (< {config.min_inliers})"
             break

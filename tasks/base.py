@@ -19,6 +19,7 @@ import logging
 import os
 import shutil
 import socket
+import threading
 import time
 import uuid
 from importlib import metadata
@@ -202,11 +203,13 @@ class ArtifactTask(luigi.Task):
         except OSError as e:
             raise OSError(f"{tmp}: cannot write to the artifact root ({e})") from e
         started, t0 = dt.datetime.now(dt.UTC), time.time()
+        peak = PeakMemory()
         log.info(
             "%s[%s] %s: building into %s", self.get_task_family(), self.scene, self.version(), tmp
         )
         try:
-            figures = self.build(tmp) or {}
+            with peak:
+                figures = self.build(tmp) or {}
             manifest = {
                 "stage": self.get_task_family(),
                 "scene": self.scene,
@@ -217,6 +220,7 @@ class ArtifactTask(luigi.Task):
                 "started": started.isoformat(),
                 "finished": dt.datetime.now(dt.UTC).isoformat(),
                 "duration_s": float(time.time() - t0),
+                "peak_rss_mb": peak.peak_mb,
                 "host": socket.gethostname(),
                 "packages": _package_versions(),
                 "figures": _jsonable(figures),
@@ -258,6 +262,39 @@ def stage_lock(stage_dir: Path):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+class PeakMemory:
+    """Peak resident memory of this process while the block runs (sampled every 50 ms)."""
+
+    def __init__(self):
+        self.peak_mb = 0.0
+        self._stop = threading.Event()
+
+    @staticmethod
+    def rss_mb() -> float:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except OSError:  # not Linux: fall back to the process-lifetime peak
+            import resource
+
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    def _poll(self):
+        while not self._stop.wait(0.05):
+            self.peak_mb = max(self.peak_mb, self.rss_mb())
+
+    def __enter__(self):
+        self.peak_mb = self.rss_mb()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak_mb = float(max(self.peak_mb, self.rss_mb()))
 
 
 def set_latest(stage_dir: Path, version: str) -> None:

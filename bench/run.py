@@ -1,0 +1,275 @@
+"""Benchmarks: per-stage time and memory, NeRF PSNR, CRR and CRR + NPR accuracy, the classical
+peer, ablations and scaling. Prints JSON lines and a table.
+
+    python -m bench.run [--scenes demo fox temple_ring] [--preset cpu] [--ablations]
+                        [--scaling] [--out bench-artifacts]
+
+demo is generated under <out>/data; the real scenes are read from ../shared/data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import luigi
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+STAGES = [
+    "IngestScene",
+    "FitNerf",
+    "RenderViews",
+    "FilterViews",
+    "SelectReferenceViews",
+    "TrainStage1",
+    "TrainStage2",
+    "LocalizeQueries",
+    "RefinePoses",
+    "EvaluateScene",
+]
+ABLATIONS = {
+    "DIMM baseline": dict(nerf_aug=False, reference_views=False, confidence=False, mu=0.0),
+    "no NeRF aug": dict(nerf_aug=False),
+    "mu = 0": dict(mu=0.0),
+    "single-stage": dict(single_stage=True),
+    "full NaCR": {},
+}
+METRIC_KEYS = (
+    "median_rot_deg",
+    "median_trans",
+    "median_trans_rel",
+    "recall_2pct_2deg",
+    "recall_5pct_5deg",
+    "seconds_per_query",
+)
+
+
+@contextmanager
+def roots(data_root: Path, artifact_root: Path, preset: str):
+    old = {k: os.environ.get(k) for k in ("NACR_DATA_ROOT", "NACR_ARTIFACT_ROOT", "NACR_PRESET")}
+    os.environ.update(
+        NACR_DATA_ROOT=str(data_root), NACR_ARTIFACT_ROOT=str(artifact_root), NACR_PRESET=preset
+    )
+    luigi.task_register.Register.clear_instance_cache()
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        luigi.task_register.Register.clear_instance_cache()
+
+
+def data_root_for(scene: str, out: Path) -> Path:
+    return out / "data" if scene == "demo" else SHARED
+
+
+def _manifest(art: Path, scene: str, stage: str) -> dict:
+    from data_contracts import read_manifest
+
+    return read_manifest(art / scene / stage / "latest" / "manifest.json")
+
+
+def run_scene(scene: str, preset: str, out: Path, params: dict | None = None) -> dict:
+    import pipeline
+
+    with roots(data_root_for(scene, out), out / "artifacts", preset):
+        task = pipeline.EvaluateScene(scene=scene, **(params or {}))
+        t0 = time.time()
+        if not luigi.build([task], local_scheduler=True, log_level="WARNING"):
+            raise RuntimeError(f"pipeline failed for {scene}")
+        metrics = json.loads((task.artifact_dir / "metrics.json").read_text())
+        art = out / "artifacts"
+        stages = {st: _manifest(art, scene, st) for st in STAGES}
+    row = {
+        "bench": "scene",
+        "scene": scene,
+        "preset": preset,
+        "wall_s": time.time() - t0,
+        "heldout_psnr": stages["FitNerf"]["figures"].get("heldout_psnr"),
+    }
+    for st, m in stages.items():
+        row[f"{st}_s"] = m["duration_s"]
+        row[f"{st}_peak_mb"] = m.get("peak_rss_mb")
+    for method in ("crr", "npr"):
+        for k in METRIC_KEYS:
+            row[f"{method}_{k}"] = metrics[method][k]
+    row["map_s"] = sum(stages[s]["duration_s"] for s in STAGES[:7])
+    row["map_peak_mb"] = max(stages[s].get("peak_rss_mb") or 0 for s in STAGES[:7])
+    return row
+
+
+def run_classical(scene: str, preset: str, out: Path) -> dict:
+    """The classical peer on the same ingested images and split."""
+    from nacr_core import classical, metrics
+    from nacr_core import geometry as geo
+    from tasks.common import frames
+
+    art = out / "artifacts" / scene / "IngestScene" / "latest"
+    fs = frames(art)
+    train, test = fs.select("train"), fs.select("test")
+    cfg = classical.ClassicalConfig()
+    t0 = time.time()
+    cmap = classical.build_map(
+        [fs.image(i) for i in train], fs.K_N33[train], fs.R_N33[train], fs.centres_N3[train], cfg
+    )
+    map_s = time.time() - t0
+    Rs, cs, secs = [], [], []
+    for i in test:
+        R, c, _, s = classical.localize(cmap, fs.image(i), fs.K_N33[i], cfg)
+        Rs.append(R)
+        cs.append(c)
+        secs.append(s)
+    e = metrics.pose_errors(
+        [fs.frame_ids[i] for i in test], Rs, cs, fs.R_N33[test], fs.centres_N3[test]
+    )
+    s = metrics.summarise(e, geo.scene_scale(fs.centres_N3[train]), False, float(np.mean(secs)))
+    return {
+        "bench": "classical",
+        "scene": scene,
+        "preset": preset,
+        "map_s": map_s,
+        "points": len(cmap.points_N3),
+        **{f"sift_{k}": s[k] for k in METRIC_KEYS},
+    }
+
+
+def run_solver() -> dict:
+    from bench import solver
+
+    return solver.main(repeats=30)
+
+
+def run_scaling(preset: str, out: Path) -> list[dict]:
+    import pipeline
+    from nacr_core import demo, presets
+
+    base = presets.resolve(preset, "demo", demo.DemoConfig)
+    rows = []
+    for factor in (1, 2, 4):
+        root = out / f"scaling-x{factor}"
+        cfg = demo.DemoConfig(
+            **{**base.__dict__, "frames_per_sequence": base.frames_per_sequence * factor}
+        )
+        demo.generate(root / "data" / "demo", cfg)
+        with roots(root / "data", root / "artifacts", preset):
+            if not luigi.build(
+                [pipeline.MapScene(scene="demo")], local_scheduler=True, log_level="WARNING"
+            ):
+                raise RuntimeError("MapScene failed in the scaling run")
+            ms = [_manifest(root / "artifacts", "demo", st) for st in STAGES[:7]]
+        rows.append(
+            {
+                "bench": "scaling",
+                "factor": factor,
+                "mapping_frames": base.frames_per_sequence * factor * base.mapping_sequences,
+                "map_s": sum(m["duration_s"] for m in ms),
+                "map_peak_mb": max(m.get("peak_rss_mb") or 0 for m in ms),
+            }
+        )
+    for r in rows:
+        r["time_ratio"] = r["map_s"] / rows[0]["map_s"]
+        r["memory_ratio"] = r["map_peak_mb"] / rows[0]["map_peak_mb"]
+    return rows
+
+
+def table(rows: list[dict], keys: list[str]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return "-" if v is None else str(v)
+
+    lines = [" | ".join(keys), " | ".join("---" for _ in keys)]
+    lines += [" | ".join(fmt(r.get(k)) for k in keys) for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--scenes", nargs="+", default=["demo", "fox", "temple_ring"])
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--out", default="bench-artifacts", type=Path)
+    ap.add_argument("--ablations", action="store_true", help="the component table, per scene")
+    ap.add_argument("--scaling", action="store_true", help="demo with 1x, 2x, 4x frames")
+    args = ap.parse_args(argv)
+    rows = [run_solver()]
+    for scene in args.scenes:
+        if scene != "demo" and not (SHARED / scene).is_dir():
+            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
+            continue
+        row = run_scene(scene, args.preset, args.out)
+        row.update(run_classical(scene, args.preset, args.out))
+        row["bench"] = "scene"
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        if args.ablations:
+            for name, params in ABLATIONS.items():
+                r = run_scene(scene, args.preset, args.out, params)
+                r.update(bench="ablation", variant=name)
+                rows.append(r)
+                print(json.dumps(r), flush=True)
+    if args.scaling:
+        for r in run_scaling(args.preset, args.out):
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    scenes = [r for r in rows if r["bench"] == "scene"]
+    print(
+        "\n"
+        + table(
+            scenes,
+            [
+                "scene",
+                "heldout_psnr",
+                "map_s",
+                "map_peak_mb",
+                "crr_median_rot_deg",
+                "crr_median_trans_rel",
+                "npr_median_rot_deg",
+                "npr_median_trans_rel",
+                "sift_median_rot_deg",
+                "sift_median_trans_rel",
+                "crr_seconds_per_query",
+                "npr_seconds_per_query",
+                "sift_seconds_per_query",
+            ],
+        )
+    )
+    abl = [r for r in rows if r["bench"] == "ablation"]
+    if abl:
+        print(
+            "\n"
+            + table(
+                abl,
+                [
+                    "scene",
+                    "variant",
+                    "crr_median_rot_deg",
+                    "crr_median_trans_rel",
+                    "npr_median_rot_deg",
+                    "npr_median_trans_rel",
+                ],
+            )
+        )
+    sc = [r for r in rows if r["bench"] == "scaling"]
+    if sc:
+        print(
+            "\n"
+            + table(
+                sc,
+                ["factor", "mapping_frames", "map_s", "map_peak_mb", "time_ratio", "memory_ratio"],
+            )
+        )
+    return rows
+
+
+if __name__ == "__main__":
+    main()

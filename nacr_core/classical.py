@@ -1,0 +1,114 @@
+"""A classical peer for the benchmarks: SIFT + a map triangulated from the known mapping poses +
+PnP (pycolmap LO-RANSAC with refinement) per query."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .refine import pnp
+
+
+@dataclass(frozen=True)
+class ClassicalConfig:
+    neighbours: int = 4
+    """Mapping neighbours (by camera distance) each mapping image is matched with."""
+    ratio: float = 0.8
+    """Lowe ratio test."""
+    max_reproj_px: float = 2.0
+    """Triangulated points reprojecting worse than this in either view are dropped."""
+    retrieval: int = 4
+    """Mapping images (most matches) whose points a query is matched against."""
+    max_error_px: float = 4.0
+    """PnP RANSAC threshold."""
+
+
+@dataclass
+class ImageFeatures:
+    uv_N2: np.ndarray
+    desc_ND: np.ndarray
+
+
+def sift(rgb: np.ndarray) -> ImageFeatures:
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    kp, desc = cv2.SIFT_create().detectAndCompute(g, None)
+    uv = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) + 0.5
+    return ImageFeatures(uv, desc if desc is not None else np.zeros((0, 128), np.float32))
+
+
+def ratio_matches(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
+    """Index pairs (i in a, j in b) passing the ratio test."""
+    if len(a) < 2 or len(b) < 2:
+        return np.zeros((0, 2), int)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a, b, k=2)
+    good = [
+        (p[0].queryIdx, p[0].trainIdx)
+        for p in pairs
+        if len(p) == 2 and p[0].distance < ratio * p[1].distance
+    ]
+    return np.array(good, int).reshape(-1, 2)
+
+
+def _projection(K, R_wfc, c):
+    R_cw, t_cw = geo.invert_rt(R_wfc, c)
+    return K @ np.concatenate([R_cw, t_cw[:, None]], 1)
+
+
+def _reproj_err(P, X, uv):
+    x = np.concatenate([X, np.ones((len(X), 1))], 1) @ P.T
+    return np.linalg.norm(x[:, :2] / x[:, 2:] - uv, axis=1), x[:, 2]
+
+
+@dataclass
+class ClassicalMap:
+    points_N3: np.ndarray
+    desc_ND: np.ndarray
+    image_of_point_N: np.ndarray
+
+
+def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> ClassicalMap:
+    feats = [sift(im) for im in images]
+    pts, descs, owners = [], [], []
+    for i in range(len(images)):
+        dist = np.linalg.norm(centres_N3 - centres_N3[i], axis=1)
+        for j in np.argsort(dist)[1 : config.neighbours + 1]:
+            if j < i:
+                continue  # each pair once
+            mt = ratio_matches(feats[i].desc_ND, feats[j].desc_ND, config.ratio)
+            if len(mt) < 8:
+                continue
+            Pi = _projection(K_N33[i], R_N33[i], centres_N3[i])
+            Pj = _projection(K_N33[j], R_N33[j], centres_N3[j])
+            ui, uj = feats[i].uv_N2[mt[:, 0]], feats[j].uv_N2[mt[:, 1]]
+            Xh = cv2.triangulatePoints(Pi, Pj, ui.T, uj.T).T
+            X = Xh[:, :3] / Xh[:, 3:]
+            ei, zi = _reproj_err(Pi, X, ui)
+            ej, zj = _reproj_err(Pj, X, uj)
+            ok = (ei < config.max_reproj_px) & (ej < config.max_reproj_px) & (zi > 0) & (zj > 0)
+            pts.append(X[ok])
+            descs.append(feats[i].desc_ND[mt[ok, 0]])
+            owners.append(np.full(ok.sum(), i))
+    if not pts:
+        return ClassicalMap(np.zeros((0, 3)), np.zeros((0, 128), np.float32), np.zeros(0, int))
+    return ClassicalMap(np.concatenate(pts), np.concatenate(descs), np.concatenate(owners))
+
+
+def localize(cmap: ClassicalMap, rgb: np.ndarray, K_33: np.ndarray, config: ClassicalConfig):
+    """(R_world_from_cam, centre, inliers, seconds); R and centre are None on failure."""
+    t0 = time.time()
+    f = sift(rgb)
+    mt = ratio_matches(f.desc_ND, cmap.desc_ND, config.ratio)
+    if len(mt) < 6:
+        return None, None, 0, time.time() - t0
+    votes = np.bincount(cmap.image_of_point_N[mt[:, 1]])
+    best = np.argsort(votes)[::-1][: config.retrieval]
+    mt = mt[np.isin(cmap.image_of_point_N[mt[:, 1]], best)]
+    h, w = rgb.shape[:2]
+    res = pnp(f.uv_N2[mt[:, 0]], cmap.points_N3[mt[:, 1]], K_33, w, h, config.max_error_px)
+    if res is None:
+        return None, None, 0, time.time() - t0
+    return res[0], res[1], res[2], time.time() - t0

@@ -1,0 +1,31 @@
+"""The benchmark harness on a tiny setting: every promised column is present and finite."""
+
+import math
+
+from bench import run
+
+
+def test_bench_harness_smoke(tmp_path, monkeypatch):
+    monkeypatch.setenv("NACR_PRESET", "tiny")
+    rows = run.main(["--scenes", "demo", "--preset", "tiny", "--out", str(tmp_path)])
+    solver = [r for r in rows if r["bench"] == "solver"][0]
+    assert solver["rays"] == 972 and solver["median_ms"] > 0
+    scene = [r for r in rows if r["bench"] == "scene"][0]
+    timed = [f"{s}_s" for s in run.STAGES] + [f"{s}_peak_mb" for s in run.STAGES]
+    for key in [
+        "heldout_psnr",
+        "map_s",
+        "map_peak_mb",
+        "points",
+        *timed,
+        "crr_seconds_per_query",
+        "npr_seconds_per_query",
+        "sift_seconds_per_query",
+    ]:
+        assert isinstance(scene[key], (int, float)) and math.isfinite(scene[key]), key
+    for method in ("crr", "npr", "sift"):
+        for k in run.METRIC_KEYS:
+            # accuracy figures are finite numbers, or None where every query failed
+            v = scene[f"{method}_{k}"]
+            assert v is None or math.isfinite(v), (method, k, v)
+    assert scene["map_peak_mb"] >= scene["FitNerf_peak_mb"] > 50
