@@ -38,7 +38,8 @@ PRESETS: dict[str, dict[str, dict]] = {
             "chunk": 16384,
         },
         "novel_views": {"synthetic_proportion": 1.0},
-        "regressor": {"patch": 16, "width": 192, "hidden": 512},
+        # DA3 ViT-S/B backbone: pass --backbone-weights /path/to/da3-small.safetensors
+        "regressor": {"backbone": "da3", "patch": 14, "width": 256, "hidden": 512},
         "stage1": {
             "steps": 40000,
             "lr": 1e-4,

@@ -23,7 +23,11 @@ from . import geometry as geo
 @dataclass(frozen=True)
 class RegressorConfig:
     backbone: str = "cnn"
-    """Backbone: `cnn` (weights-free, trained with the scene)."""
+    """Backbone: `cnn` (weights-free, trained with the scene) or `da3` (DA3's DINOv2)."""
+    weights: str = ""
+    """`da3`: path of the DA3 Small/Base checkpoint (.safetensors or torch) the user names."""
+    trainable_blocks: int = 2
+    """`da3`: the last blocks that train; the rest of the ViT is frozen."""
     patch: int = 8
     """Patch size in pixels (the backbone's stride); 14 for DINOv2 backbones."""
     width: int = 96
@@ -93,6 +97,49 @@ class CnnBackbone(nn.Module):
         return self.last(early_BCHW).flatten(2).transpose(1, 2)
 
 
+class Da3Backbone(nn.Module):
+    """DA3's DINOv2 over [reference views..., query]: view 0 is the first reference, so the
+    query's tokens are computed relative to the fixed reference frame through the cross-view
+    blocks. Tokens are the last layer's features (projected to `width`), the global token is
+    the query's camera token. Only the last `trainable_blocks` blocks train."""
+
+    joint_views = True
+
+    def __init__(self, config: RegressorConfig, state: dict | None = None):
+        super().__init__()
+        from .vit import DA3Vit, load_checkpoint
+
+        if state is None:
+            if not config.weights:
+                raise ValueError(
+                    "backbone 'da3' needs a checkpoint: set the regressor's "
+                    "`weights` to a DA3 Small/Base file"
+                )
+            state = load_checkpoint(config.weights)
+        self.vit = DA3Vit.from_state_dict(state)
+        if self.vit.config.patch != config.patch:
+            raise ValueError(
+                f"da3 checkpoint has patch {self.vit.config.patch}, but the "
+                f"regressor is configured with patch {config.patch}"
+            )
+        n_frozen = self.vit.config.depth - config.trainable_blocks
+        for name, p in self.vit.named_parameters():
+            trainable = name.startswith("norm.") or any(
+                name.startswith(f"blocks.{i}.") for i in range(n_frozen, self.vit.config.depth)
+            )
+            p.requires_grad_(trainable)
+        D = 2 * self.vit.config.dim
+        self.proj = nn.Linear(D, config.width)
+        self.global_proj = nn.Linear(D, config.width)
+
+    def forward(self, img_B3HW, ref_R3HW):
+        B = img_B3HW.shape[0]
+        views = torch.cat([ref_R3HW[None].expand(B, -1, -1, -1, -1), img_B3HW[:, None]], 1)
+        feats, cam = self.vit(views)[0]  # (B, S, N, 2D), (B, S, 2D)
+        tok = self.proj(feats)
+        return tok[:, -1], self.global_proj(cam[:, -1]), tok[:, :-1], feats[:, -1]
+
+
 class Decoder(nn.Module):
     """DIMM patch head: [local, global, location, reference tokens] -> parallel mappers fused by
     semantic attention -> (direction, moment, c_d, c_m)."""
@@ -138,16 +185,26 @@ def location_features(uv_N2: torch.Tensor, size_2: tuple[int, int], n_freq: int)
 
 
 class RayRegressor(nn.Module):
-    def __init__(self, config: RegressorConfig, centre_3=(0, 0, 0), scale: float = 1.0):
+    def __init__(
+        self,
+        config: RegressorConfig,
+        centre_3=(0, 0, 0),
+        scale: float = 1.0,
+        backbone_state: dict | None = None,
+    ):
         super().__init__()
         self.config = config
-        if config.backbone != "cnn":
-            raise ValueError(f"unknown backbone {config.backbone!r}; available: cnn")
         D = config.width
-        self.backbone = CnnBackbone(config.patch, D)
+        if config.backbone == "cnn":
+            self.backbone = CnnBackbone(config.patch, D)
+        elif config.backbone == "da3":
+            self.backbone = Da3Backbone(config, backbone_state)
+        else:
+            raise ValueError(f"unknown backbone {config.backbone!r}; available: cnn, da3")
+        disc_in = 2 * self.backbone.vit.config.dim if config.backbone == "da3" else D
         loc_dim = 2 + 4 * config.pos_frequencies
         self.decoder = Decoder(D * (2 + config.references) + loc_dim, config)
-        self.discriminator = nn.Sequential(nn.Linear(D, 64), nn.GELU(), nn.Linear(64, 1))
+        self.discriminator = nn.Sequential(nn.Linear(disc_in, 64), nn.GELU(), nn.Linear(64, 1))
         self.register_buffer("centre", torch.tensor(centre_3, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale)))
         self.register_buffer("ref_images", torch.zeros(0))
@@ -163,16 +220,22 @@ class RayRegressor(nn.Module):
         B, _, H, W = img_B3HW.shape
         p = self.config.patch
         nv, nu = H // p, W // p
-        tok, glob, early = self.tokens(img_B3HW[:, :, : nv * p, : nu * p])
+        img = img_B3HW[:, :, : nv * p, : nu * p]
+        ref_img = self.ref_images
+        if self.config.references and ref_img.shape[-2:] != (nv * p, nu * p):
+            ref_img = F.interpolate(
+                ref_img, size=(nv * p, nu * p), mode="bilinear", align_corners=False
+            )
+        if getattr(self.backbone, "joint_views", False):
+            refs = ref_img if self.config.references else img[:0]
+            tok, glob, ref_tok, early = self.backbone(img, refs)  # ref_tok (B, R, N, D)
+        else:
+            tok, glob, early = self.tokens(img)
+            if self.config.references:
+                ref_tok = self.tokens(ref_img)[0][None].expand(B, -1, -1, -1)
         parts = [tok, glob[:, None].expand(-1, tok.shape[1], -1)]
         if self.config.references:
-            ref_img = self.ref_images
-            if ref_img.shape[-2:] != (nv * p, nu * p):
-                ref_img = F.interpolate(
-                    ref_img, size=(nv * p, nu * p), mode="bilinear", align_corners=False
-                )
-            ref_tok, _, _ = self.tokens(ref_img)  # (R, N, D)
-            parts.append(ref_tok.transpose(0, 1).reshape(1, tok.shape[1], -1).expand(B, -1, -1))
+            parts.append(ref_tok.transpose(1, 2).reshape(B, tok.shape[1], -1))
         uv = torch.as_tensor(
             geo.patch_centres(nu * p, nv * p, p), dtype=img_B3HW.dtype, device=img_B3HW.device
         )
@@ -184,7 +247,11 @@ class RayRegressor(nn.Module):
     def adversarial_logits(self, early_BCHW, pick_P):
         """Discriminator logits of the picked patches. Only the backbone's trainable last
         blocks (through a gradient reversal) and the discriminator receive its gradient."""
-        tok = self.backbone.adapt(early_BCHW.detach())
+        if getattr(self.backbone, "joint_views", False):
+            # frozen blocks get no gradient anyway; the trainable last blocks do
+            tok = early_BCHW
+        else:
+            tok = self.backbone.adapt(early_BCHW.detach())
         tok = tok.reshape(-1, tok.shape[-1])[pick_P]
         return self.discriminator(GradReverse.apply(tok))[:, 0]
 
@@ -211,7 +278,12 @@ class RayRegressor(nn.Module):
     @classmethod
     def load(cls, path, device="cpu") -> RayRegressor:
         blob = torch.load(path, map_location=device, weights_only=True)
-        model = cls(RegressorConfig(**blob["config"]))
+        vit_state = {
+            k[len("backbone.vit.") :]: v
+            for k, v in blob["state"].items()
+            if k.startswith("backbone.vit.")
+        }
+        model = cls(RegressorConfig(**blob["config"]), backbone_state=vit_state or None)
         model.ref_images = blob["state"]["ref_images"]
         model.load_state_dict(blob["state"])
         return model.to(device).eval()

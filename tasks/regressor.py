@@ -69,6 +69,7 @@ class _RegressorStage(ArtifactTask):
     single_stage = luigi.BoolParameter(default=False, description="L_R from the start")
     mu = luigi.FloatParameter(default=-1.0, description="rendering-loss weight; <0: preset")
     backbone = luigi.Parameter(default="", description="backbone; empty: preset")
+    backbone_weights = luigi.Parameter(default="", description="DA3 checkpoint file (da3)")
 
     def regressor_config(self) -> regressor.RegressorConfig:
         cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
@@ -77,6 +78,7 @@ class _RegressorStage(ArtifactTask):
             references=cfg.references if self.reference_views else 0,
             confidence=self.confidence,
             backbone=self.backbone or cfg.backbone,
+            weights=self.backbone_weights or cfg.weights,
         )
 
     def stage_config(self, stage: str) -> training.TrainConfig:

@@ -1,0 +1,92 @@
+"""DA3 backbone: our ViT reproduces the depth-anything-3 package's tokens for the same weights,
+and the regressor loads such a checkpoint from a file the test writes."""
+
+import numpy as np
+import pytest
+import torch
+
+from nacr_core import regressor, training
+from nacr_core.vit import DA3Vit, VitConfig, rope_2d
+
+da3 = pytest.importorskip(
+    "depth_anything_3.model.dinov2.dinov2",
+    reason="depth-anything-3 is installed by .ci/run (pip install --no-deps depth-anything-3 "
+    "einops omegaconf addict)",
+)
+
+
+def reference_net():
+    torch.manual_seed(0)
+    net = da3.DinoV2(
+        name="vits",
+        out_layers=[5, 7, 9, 11],
+        alt_start=4,
+        qknorm_start=4,
+        rope_start=4,
+        cat_token=True,
+    ).eval()
+    with torch.no_grad():  # move off the package's init so that every weight matters
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.02)
+    return net
+
+
+def test_tokens_match_the_package_for_the_same_weights(tmp_path):
+    net = reference_net()
+    path = tmp_path / "da3-small.pt"
+    torch.save({f"model.backbone.{k}": v for k, v in net.state_dict().items()}, path)
+    from nacr_core.vit import load_checkpoint
+
+    ours = DA3Vit.from_state_dict(load_checkpoint(path)).eval()
+    assert ours.config == VitConfig()  # ViT-S, alt/qknorm/rope from block 4, inferred
+    x = torch.randn(1, 2, 3, 112, 154)
+    with torch.no_grad():
+        ref, _ = net(x)
+        mine = ours(x, layers=(5, 7, 9, 11))
+    for (f_ref, cam_ref), (f, cam) in zip(ref, mine):
+        assert torch.allclose(f, f_ref, atol=1e-4)
+        assert torch.allclose(cam, cam_ref, atol=1e-4)
+
+
+def test_rope_rotates_by_position_differences_only():
+    q = torch.randn(1, 1, 2, 8)
+    k = torch.randn(1, 1, 2, 8)
+    p = torch.tensor([[[1, 2], [3, 5]]])
+    s = torch.tensor([[[4, 4], [6, 7]]])  # shifted by (3, 2)
+    a = (rope_2d(q[:, :, :1], p[:, :1], 100) * rope_2d(k[:, :, 1:], p[:, 1:], 100)).sum()
+    b = (rope_2d(q[:, :, :1], s[:, :1], 100) * rope_2d(k[:, :, 1:], s[:, 1:], 100)).sum()
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_regressor_with_da3_backbone(tmp_path):
+    net = reference_net()
+    path = tmp_path / "da3.pt"
+    torch.save({f"backbone.{k}": v for k, v in net.state_dict().items()}, path)
+    cfg = regressor.RegressorConfig(
+        backbone="da3", weights=str(path), patch=14, width=32, hidden=32, mappers=2, references=2
+    )
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 255, (56, 70, 3), dtype=np.uint8) for _ in range(3)]
+    real = training.TrainingImages(
+        imgs,
+        np.repeat(np.eye(3)[None], 3, 0) * [60, 60, 1] + [[0, 0, 35], [0, 0, 28], [0, 0, 0]],
+        np.repeat(np.eye(3)[None], 3, 0),
+        rng.normal(size=(3, 3)),
+    )
+    model = training.make_model(real, np.array([0, 1]), cfg, "cpu")
+    trainable = {
+        n.split(".")[1]
+        for n, p in model.backbone.vit.named_parameters()
+        if p.requires_grad and n.startswith("blocks.")
+    }
+    assert trainable == {"10", "11"}
+    d, m, cd, cm, uv = model.predict(regressor.image_tensor(imgs[2])[None])
+    assert d.shape == (1, 4 * 5, 3) and torch.allclose(d.norm(dim=-1), torch.ones(1, 20))
+    model.save(tmp_path / "r.pt")
+    path.unlink()  # the saved regressor carries its backbone; the checkpoint is not needed
+    back = regressor.RayRegressor.load(tmp_path / "r.pt")
+    for a, b in zip(
+        model.predict(regressor.image_tensor(imgs[2])[None]),
+        back.predict(regressor.image_tensor(imgs[2])[None]),
+    ):
+        assert torch.allclose(a, b, atol=1e-6)
