@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import cv2
+import luigi
 import numpy as np
 import torch
 
@@ -79,8 +81,15 @@ def _write_views(out_dir: Path, views: list[dict]) -> None:
 
 
 class _NovelViewTask(ArtifactTask):
+    synthetic_proportion = luigi.FloatParameter(
+        default=-1.0, description="novel views per mapping frame; <0: preset"
+    )
+
     def view_config(self):
-        return presets.resolve(self.preset_name, "novel_views", novel_views.NovelViewConfig)
+        cfg = presets.resolve(self.preset_name, "novel_views", novel_views.NovelViewConfig)
+        if self.synthetic_proportion >= 0:
+            cfg = dataclasses.replace(cfg, synthetic_proportion=self.synthetic_proportion)
+        return cfg
 
     def candidates(self, count: int, rng):
         ingest = frames(self.upstream_dir("IngestScene"))

@@ -70,6 +70,9 @@ class _RegressorStage(ArtifactTask):
     mu = luigi.FloatParameter(default=-1.0, description="rendering-loss weight; <0: preset")
     backbone = luigi.Parameter(default="", description="backbone; empty: preset")
     backbone_weights = luigi.Parameter(default="", description="DA3 checkpoint file (da3)")
+    synthetic_proportion = luigi.FloatParameter(
+        default=-1.0, description="novel views per mapping frame; <0: preset"
+    )
 
     def regressor_config(self) -> regressor.RegressorConfig:
         cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
@@ -97,7 +100,7 @@ class _RegressorStage(ArtifactTask):
             "SelectReferenceViews": SelectReferenceViews(scene=self.scene, preset=self.preset),
         }
         if self.nerf_aug:
-            req["FilterViews"] = FilterViews(scene=self.scene, preset=self.preset)
+            req["FilterViews"] = self.clone(FilterViews)
         if self.stage_config(self.STAGE).mu > 0:
             req["FitNerf"] = FitNerf(scene=self.scene, preset=self.preset)
         return req

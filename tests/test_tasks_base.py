@@ -107,3 +107,39 @@ def test_env_overrides_config(roots, monkeypatch, name):
 
     monkeypatch.setenv(name, "paper")
     assert settings()["preset"] == "paper"
+
+
+def test_unwritable_artifact_root_fails_clearly(roots, monkeypatch, tmp_path):
+    ro = tmp_path / "readonly"
+    ro.mkdir()
+    (ro / "s").write_text("a file where the scene folder should be")
+    monkeypatch.setenv("NACR_ARTIFACT_ROOT", str(ro))
+    t = Source(scene="s")
+    with pytest.raises(OSError, match="cannot create the artifact directory"):
+        t.run()
+    assert not t.complete()
+
+
+def test_truncated_table_is_detected_and_rebuilt(roots):
+    import data_contracts as dc
+
+    class Table(ArtifactTask):
+        def requires(self):
+            return None
+
+        def build(self, out_dir):
+            cols = {"step": [1], "seconds": [0.5], "metric": ["loss"], "value": [0.25]}
+            dc.write_table(cols, dc.TRAIN_LOG, out_dir / "train_log.parquet")
+            return {}
+
+    t = Table(scene="s")
+    assert run(t)
+    path = t.artifact_dir / "train_log.parquet"
+    path.write_bytes(path.read_bytes()[:50])
+    with pytest.raises(dc.ContractError, match="not a readable Parquet"):
+        dc.read_table(path, dc.TRAIN_LOG)
+    assert not t.complete()  # checksum mismatch: moved aside
+    assert any(p.name.startswith(".broken-") for p in t.stage_dir.iterdir())
+    luigi.task_register.Register.clear_instance_cache()
+    assert run(Table(scene="s"))
+    assert dc.read_table(path, dc.TRAIN_LOG).column("value").to_pylist() == [0.25]
