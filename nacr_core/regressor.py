@@ -42,6 +42,9 @@ class RegressorConfig:
     """Predict ray confidences (False: constant confidence 1, as baseline DIMM)."""
     pos_frequencies: int = 6
     """Fourier frequencies of the image-location feature."""
+    global_pool: int = 4
+    """`cnn`: the global token sees a global_pool x global_pool grid of pooled features (the
+    layout of the view, which orientation depends on); 0 = plain mean pooling."""
 
 
 class GradReverse(torch.autograd.Function):
@@ -71,8 +74,9 @@ def _block(i, o, stride):
 class CnnBackbone(nn.Module):
     """Residual CNN, stride `patch` (a power of two), tokens (B, N, D) + global token (B, D)."""
 
-    def __init__(self, patch: int, width: int):
+    def __init__(self, patch: int, width: int, global_pool: int = 0):
         super().__init__()
+        self.global_pool = global_pool
         n_down = int(round(math.log2(patch)))
         if 2**n_down != patch:
             raise ValueError(f"cnn backbone needs a power-of-two patch size, got {patch}")
@@ -84,14 +88,22 @@ class CnnBackbone(nn.Module):
         self.stem = nn.Sequential(*layers)
         # The trainable "last blocks" that the adversarial loss adapts.
         self.last = nn.Sequential(_block(c_in, width, 1), nn.Conv2d(width, width, 1))
-        self.global_mlp = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, width))
+        g_in = width * max(global_pool, 1) ** 2
+        self.global_mlp = nn.Sequential(
+            nn.Linear(g_in, 2 * width), nn.GELU(), nn.Linear(2 * width, width)
+        )
 
     def forward(self, img_B3HW):
         """Tokens (B, N, D) row-major, global token (B, D), and the early features that the
         adversarial branch re-runs through `last` with gradients stopped."""
         early = self.stem(img_B3HW)
-        tokens = self.adapt(early)
-        return tokens, self.global_mlp(tokens.mean(1)), early
+        f = self.last(early)
+        tokens = f.flatten(2).transpose(1, 2)
+        if self.global_pool:
+            g = F.adaptive_avg_pool2d(f, self.global_pool).flatten(1)
+        else:
+            g = tokens.mean(1)
+        return tokens, self.global_mlp(g), early
 
     def adapt(self, early_BCHW):
         return self.last(early_BCHW).flatten(2).transpose(1, 2)
@@ -196,7 +208,7 @@ class RayRegressor(nn.Module):
         self.config = config
         D = config.width
         if config.backbone == "cnn":
-            self.backbone = CnnBackbone(config.patch, D)
+            self.backbone = CnnBackbone(config.patch, D, config.global_pool)
         elif config.backbone == "da3":
             self.backbone = Da3Backbone(config, backbone_state)
         else:

@@ -55,6 +55,9 @@ class TrainConfig:
     """s: the rendering loss renders s x s rays per patch."""
     log_every: int = 100
     """Steps between progress lines / log rows."""
+    colour_jitter: float = 0.2
+    """Per-image random channel gains in 1 +- jitter and offsets in +- jitter / 2 (robustness
+    to lighting changes between mapping and query); 0 disables."""
 
 
 @dataclass
@@ -126,6 +129,23 @@ def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
     return res
 
 
+def jitter_colours(batch_B3HW, amount: float, rng: np.random.Generator):
+    """Random per-image channel gains and offsets, applied in [0, 1] colour space."""
+    B = batch_B3HW.shape[0]
+    gain = torch.as_tensor(
+        rng.uniform(1 - amount, 1 + amount, (B, 3, 1, 1)),
+        dtype=batch_B3HW.dtype,
+        device=batch_B3HW.device,
+    )
+    off = torch.as_tensor(
+        rng.uniform(-amount / 2, amount / 2, (B, 1, 1, 1)),
+        dtype=batch_B3HW.dtype,
+        device=batch_B3HW.device,
+    )
+    raw = (batch_B3HW * 0.25 + 0.45) * gain + off
+    return (raw.clamp(0, 1) - 0.45) / 0.25
+
+
 def make_model(
     real: TrainingImages, ref_idx: np.ndarray, config: RegressorConfig, device, seed: int = 0
 ):
@@ -177,7 +197,9 @@ def train(
                 Rs.append(s.R[i])
                 cs.append(s.centres[i])
                 labels.append(label)
-        batch = torch.stack(imgs).to(device)
+        batch = clean = torch.stack(imgs).to(device)
+        if config.colour_jitter > 0:
+            batch = jitter_colours(batch, config.colour_jitter, rng)
         K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
@@ -214,7 +236,8 @@ def train(
                 model.config.patch,
             )
             rgb, _, _ = nerf.render(o.reshape(-1, 3), dirs.reshape(-1, 3))
-            target = sample_patch_colours(batch * 0.25 + 0.45, b_idx[:k], uv[n_idx[:k]], du, dv)
+            # the photometric target is the un-jittered image (the NeRF renders true colours)
+            target = sample_patch_colours(clean * 0.25 + 0.45, b_idx[:k], uv[n_idx[:k]], du, dv)
             l_r = ((rgb.reshape(k, -1, 3) - target) ** 2).sum(-1).mean()
             loss = loss + config.mu * l_r
             terms["loss_r"] = float(l_r.detach())
