@@ -20,20 +20,10 @@ from pathlib import Path
 import luigi
 import numpy as np
 
+from pipeline import STAGES
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
-STAGES = [
-    "IngestScene",
-    "FitNerf",
-    "RenderViews",
-    "FilterViews",
-    "SelectReferenceViews",
-    "TrainStage1",
-    "TrainStage2",
-    "LocalizeQueries",
-    "RefinePoses",
-    "EvaluateScene",
-]
 ABLATIONS = {
     "DIMM baseline": dict(nerf_aug=False, reference_views=False, confidence=False, mu=0.0),
     "no NeRF aug": dict(nerf_aug=False),

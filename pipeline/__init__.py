@@ -20,7 +20,22 @@ from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses
 from tasks.nerf import FilterViews, FitNerf, RenderViews
 from tasks.regressor import SelectReferenceViews, TrainStage1, TrainStage2, _RegressorStage
 
+# Every stage task, in DAG order (what bench, inspection and tests iterate over).
+STAGES = [
+    "IngestScene",
+    "FitNerf",
+    "RenderViews",
+    "FilterViews",
+    "SelectReferenceViews",
+    "TrainStage1",
+    "TrainStage2",
+    "LocalizeQueries",
+    "RefinePoses",
+    "EvaluateScene",
+]
+
 __all__ = [
+    "STAGES",
     "IngestScene",
     "FitNerf",
     "RenderViews",

@@ -123,6 +123,21 @@ class _RegressorStage(ArtifactTask):
     def config(self):
         return {"regressor": self.regressor_config(), "train": self.stage_config(self.STAGE)}
 
+    def train_and_save(self, model, real, syn, out_dir: Path) -> dict:
+        """Run this stage's training, write weights and train_log.parquet, return figures."""
+        rows = training.train(
+            model,
+            real,
+            syn,
+            self.stage_config(self.STAGE),
+            self.torch_device,
+            seed=seed_of(self.version()),
+            nerf=self.nerf_model(),
+        )
+        model.save(out_dir / "regressor.pt")
+        write_log(rows, out_dir / "train_log.parquet")
+        return {k: last(rows, k) for k in ("loss_rc", "loss_r", "dir_err_deg")}
+
 
 class TrainStage1(_RegressorStage):
     """L_RC + adversarial feature alignment on a 2:1 real:rendered mix."""
@@ -149,22 +164,8 @@ class TrainStage1(_RegressorStage):
             self.regressor_config(),
             self.torch_device,
         )
-        rows = training.train(
-            model,
-            real,
-            syn,
-            self.stage_config("stage1"),
-            self.torch_device,
-            seed=seed_of(self.version()),
-            nerf=self.nerf_model(),
-        )
-        model.save(out_dir / "regressor.pt")
-        write_log(rows, out_dir / "train_log.parquet")
-        return {
-            "loss_rc": last(rows, "loss_rc"),
-            "dir_err_deg": last(rows, "dir_err_deg"),
-            "synthetic_views": 0 if syn is None else len(syn.images),
-        }
+        figures = self.train_and_save(model, real, syn, out_dir)
+        return {**figures, "synthetic_views": 0 if syn is None else len(syn.images)}
 
 
 class TrainStage2(_RegressorStage):
@@ -185,20 +186,4 @@ class TrainStage2(_RegressorStage):
             return {"steps": 0}
         _, real, syn = self.data()
         model = regressor.RayRegressor.load(src, self.torch_device)
-        rows = training.train(
-            model,
-            real,
-            syn,
-            cfg,
-            self.torch_device,
-            seed=seed_of(self.version()),
-            nerf=self.nerf_model(),
-        )
-        model.save(out_dir / "regressor.pt")
-        write_log(rows, out_dir / "train_log.parquet")
-        return {
-            "loss_rc": last(rows, "loss_rc"),
-            "loss_r": last(rows, "loss_r"),
-            "dir_err_deg": last(rows, "dir_err_deg"),
-            "steps": cfg.steps,
-        }
+        return {**self.train_and_save(model, real, syn, out_dir), "steps": cfg.steps}

@@ -7,18 +7,7 @@ import luigi
 import data_contracts as dc
 import pipeline
 
-STAGES = [
-    "IngestScene",
-    "FitNerf",
-    "RenderViews",
-    "FilterViews",
-    "SelectReferenceViews",
-    "TrainStage1",
-    "TrainStage2",
-    "LocalizeQueries",
-    "RefinePoses",
-    "EvaluateScene",
-]
+STAGES = pipeline.STAGES
 
 
 def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
