@@ -1,8 +1,9 @@
 """NPR refinement against exactly known geometry, and CRR localization on known rays."""
 
 import numpy as np
+import torch
 
-from nacr_core import demo, refine
+from nacr_core import demo, localize, refine
 from nacr_core import geometry as geo
 
 
@@ -34,3 +35,41 @@ def test_npr_keeps_the_pose_when_nothing_matches():
     out = refine.refine(demo.AnalyticRenderer(), flat, K, R, c, refine.RefineConfig())
     assert not out.refined and "matches" in out.note
     assert np.array_equal(out.R_world_from_cam_33, R) and np.array_equal(out.centre_3, c)
+
+
+class OracleRegressor:
+    """Predicts the true rays of a known camera (plus a corrupted block of patches), so that
+    localize() is checked on rays whose truth is known."""
+
+    def __init__(self, K, R, c, width, height, patch, rng):
+        self.uv = geo.patch_centres(width, height, patch)
+        d, m = geo.plucker_rays(self.uv, K, R, c)
+        bad = rng.random(len(d)) < 0.3
+        d[bad] = rng.normal(size=(bad.sum(), 3))
+        d[bad] /= np.linalg.norm(d[bad], axis=1, keepdims=True)
+        m[bad] = rng.normal(size=(bad.sum(), 3))
+        conf = np.where(bad, 0.5, 2.0)
+        self.out = [torch.as_tensor(x[None]) for x in (d, m, conf, conf)]
+
+    def predict(self, _img):
+        return (*self.out, torch.as_tensor(self.uv))
+
+
+def test_localize_recovers_the_pose_from_known_rays():
+    cfg = demo.DemoConfig(width=192, height=144)
+    K = demo.intrinsics(cfg)
+    rng = np.random.default_rng(1)
+    for R, c in demo.trajectory(rng, 4, phase=0.1, radius=0.6, height=1.3):
+        model = OracleRegressor(K, R, c, 192, 144, 8, rng)
+        loc = localize.localize(
+            model,
+            np.zeros((144, 192, 3), np.uint8),
+            K,
+            1.0,
+            localize.LocalizeConfig(),
+            np.random.default_rng(0),
+        )
+        assert loc.note is None
+        assert geo.rotation_error_deg(loc.R_world_from_cam_33, R) < 1e-4  # arccos floor
+        assert geo.translation_error(loc.centre_3, c) < 1e-6
+        assert loc.inliers > 0.6 * len(model.uv)
