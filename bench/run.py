@@ -127,8 +127,8 @@ def run_classical(scene: str, preset: str, out: Path) -> dict:
         "bench": "classical",
         "scene": scene,
         "preset": preset,
-        "map_s": map_s,
-        "points": len(cmap.points_N3),
+        "sift_map_s": map_s,
+        "sift_points": len(cmap.points_N3),
         **{f"sift_{k}": s[k] for k in METRIC_KEYS},
     }
 

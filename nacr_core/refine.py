@@ -84,6 +84,16 @@ def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):
     return R, c, int(res["num_inliers"])
 
 
+def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
+    """Normalised cross-correlation of the grey query and render (higher is better)."""
+    q = cv2.cvtColor(query_rgb, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    r = cv2.cvtColor(
+        (np.clip(render_rgb01, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY
+    ).astype(np.float64)
+    q, r = q - q.mean(), r - r.mean()
+    return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
+
+
 def refine(
     nerf,
     query_rgb: np.ndarray,
@@ -93,12 +103,24 @@ def refine(
     config: RefineConfig,
     appearance=None,
 ) -> Refinement:
+    """Render-match-PnP rounds. Each new pose must also render closer to the query (NCC) than
+    the pose it replaces; otherwise the previous pose is kept and refinement stops."""
     t0 = time.time()
     h, w = query_rgb.shape[:2]
     R, c = R_wfc_33, centre_3
-    best_inl, refined, n_matches, note = 0, False, 0, None
-    for _ in range(config.iterations):
+    best = (R, c, 0)  # the last validated pose and its PnP inliers
+    best_score, refined, n_matches, note, inliers = -np.inf, False, 0, None, 0
+    for it in range(config.iterations + 1):
         rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
+        score = photometric_score(query_rgb, rgb)
+        if it > 0:
+            if score <= best_score:
+                note = "PnP pose renders worse than the pose it would replace"
+                break
+            best, refined, note = (R, c, inliers), True, None
+        best_score = score
+        if it == config.iterations:
+            break
         render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
         q_uv, r_uv = match(query_rgb, render, config.ratio)
         n_matches = len(q_uv)
@@ -121,16 +143,12 @@ def refine(
         if good.sum() < config.min_inliers:
             note = f"{int(good.sum())} matches with reliable depth (< {config.min_inliers})"
             break
-        rays = geo.cam_directions(r_uv[good], K_33) @ R.T
-        X = c + rays * z[good, None]
+        rays = geo.cam_directions(r_uv[good], K_33) @ best[0].T
+        X = best[1] + rays * z[good, None]
         res = pnp(q_uv[good], X, K_33, w, h, config.max_error_px)
-        if res is None or res[2] < config.min_inliers or res[2] < best_inl:
-            if res is None or res[2] < config.min_inliers:
-                note = f"PnP found {0 if res is None else res[2]} inliers (< {config.min_inliers})"
+        if res is None or res[2] < config.min_inliers:
+            note = f"PnP found {0 if res is None else res[2]} inliers (< {config.min_inliers})"
             break
-        R, c, best_inl = res[0], res[1], res[2]
-        refined = True
-        note = None
-    return Refinement(
-        R, c, refined, best_inl, n_matches, time.time() - t0, None if refined else note
-    )
+        R, c, inliers = res
+    R, c, inl = best
+    return Refinement(R, c, refined, inl, n_matches, time.time() - t0, None if refined else note)

@@ -111,7 +111,7 @@ class LocalizeQueries(_RegressorStage):
 class RefinePoses(_RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2  # 2: photometric (NCC) validation of every refined pose
     STAGE = "stage2"
     resources = {}
 
