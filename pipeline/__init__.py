@@ -52,34 +52,32 @@ __all__ = [
 ]
 
 
-class MapScene(_RegressorStage, luigi.WrapperTask):
+class _SceneWrapper(_RegressorStage, luigi.WrapperTask):
+    """An entry point that is complete when its TARGET stage (with the same switches) is."""
+
+    STAGE = "stage2"
+    TARGET: type = TrainStage2
+
+    def requires(self):
+        return self.clone(self.TARGET)
+
+    def complete(self):
+        return luigi.WrapperTask.complete(self)
+
+    def run(self):
+        pass
+
+
+class MapScene(_SceneWrapper):
     """The map of a scene: everything up to Stage-2 training."""
 
-    STAGE = "stage2"
-
-    def requires(self):
-        return self.clone(TrainStage2)
-
-    def complete(self):
-        return luigi.WrapperTask.complete(self)
-
-    def run(self):
-        pass
+    TARGET = TrainStage2
 
 
-class LocalizeScene(_RegressorStage, luigi.WrapperTask):
+class LocalizeScene(_SceneWrapper):
     """Map + refined poses of the scene's queries."""
 
-    STAGE = "stage2"
-
-    def requires(self):
-        return self.clone(RefinePoses)
-
-    def complete(self):
-        return luigi.WrapperTask.complete(self)
-
-    def run(self):
-        pass
+    TARGET = RefinePoses
 
 
 class RemapScenes(luigi.WrapperTask):
