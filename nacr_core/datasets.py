@@ -332,14 +332,13 @@ def read_llff(d: Path, query_every: int) -> Scene:
     scene = Scene(d.name, d, "llff")
     for img, row, split in zip(images, arr, _every_nth_split(len(arr), query_every)):
         M = row[:15].reshape(3, 5)
-        h, w, f = M[:, 4]
+        _, w, f = M[:, 4]  # (height, width, focal) at full resolution
         # LLFF columns are (down, right, back); OpenCV is (right, down, forward).
         R = np.stack([M[:, 1], M[:, 0], -M[:, 2]], axis=1)
         wi, hi = _image_size(img)
         s = wi / w  # poses_bounds holds the full-resolution size; images may be downscaled
         K = geo.intrinsics_matrix(f * s, f * s, wi / 2, hi / 2)
         scene.frames.append(Frame(img.stem, split, img, K, R, M[:, 3], wi, hi))
-        _ = h
     return scene
 
 

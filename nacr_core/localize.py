@@ -7,7 +7,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 from . import geometry as geo
 from .regressor import RayRegressor, image_tensor
@@ -73,7 +72,3 @@ def localize(
     return Localization(
         uv, d, m, cd, cm, sol.R_world_from_cam_33, sol.centre_3, inl, time.time() - t0
     )
-
-
-def torch_threads() -> int:
-    return torch.get_num_threads()

@@ -92,9 +92,14 @@ class _NovelViewTask(ArtifactTask):
         return cfg
 
     def candidates(self, count: int, rng):
-        ingest = frames(self.upstream_dir("IngestScene"))
+        # FilterViews asks for one view per rejected slot: load the frames and NeRF once.
+        if getattr(self, "_inputs", None) is None:
+            self._inputs = (
+                frames(self.upstream_dir("IngestScene")),
+                nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device),
+            )
+        ingest, model = self._inputs
         train = ingest.select("train")
-        model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         return novel_views.render_candidates(
             model,
             ingest.K_N33[train],
