@@ -272,6 +272,23 @@ def volume_weights(density_RS: torch.Tensor, t_RS1: torch.Tensor) -> torch.Tenso
     return alpha * trans
 
 
+def median_depth(t_RS1: torch.Tensor, w_RS: torch.Tensor) -> torch.Tensor:
+    """Where the accumulated weight reaches half the ray's total, interpolated within the bin.
+
+    The expected depth (sum of w t) is biased far: the last bin reaches the far plane, and the
+    weight the field leaves there pulls the mean out by its huge midpoint. The median is what
+    lifting keypoints to 3D needs."""
+    cw = w_RS.cumsum(-1)
+    half = cw[..., -1:] / 2
+    k = torch.searchsorted(cw.detach().contiguous(), half.detach().contiguous()).clamp(
+        max=w_RS.shape[-1] - 1
+    )
+    before = torch.where(k > 0, cw.gather(-1, (k - 1).clamp_min(0)), torch.zeros_like(half))
+    frac = ((half - before) / w_RS.gather(-1, k).clamp_min(1e-9)).clamp(0, 1)
+    t0, t1 = t_RS1.gather(-1, k), t_RS1.gather(-1, k + 1)
+    return (t0 + frac * (t1 - t0))[..., 0]
+
+
 def interlevel_loss(s_nerf, w_nerf, s_prop_list, w_prop_list) -> torch.Tensor:
     """Proposal weights must bound the field's weights from above (mip-NeRF 360)."""
     w = w_nerf.detach()
@@ -387,7 +404,7 @@ class SceneNerf(nn.Module):
         out = {
             "rgb": (w[..., None] * rgb.reshape(R, S, 3)).sum(1),
             "acc": acc,
-            "depth": (w * mid).sum(-1) / acc.clamp_min(1e-6),
+            "depth": median_depth(t_RS1, w),
             "weights": w,
             "t": t_RS1,
         }

@@ -1,6 +1,8 @@
 """NPR refinement: render RGB + depth with the scene NeRF at the estimate, match the query to
 the render (SIFT + ratio test), lift the render's keypoints to 3D with the rendered depth, and
-solve PnP with pycolmap's LO-RANSAC + refinement; iterate while the inlier count grows."""
+solve PnP with pycolmap's LO-RANSAC + refinement; iterate while the pose renders closer to the
+query. The first round also matches the query to the real mapping frames nearest the estimate
+(anchors), lifted by the NeRF's depth at their poses."""
 
 from __future__ import annotations
 
@@ -25,6 +27,13 @@ class RefineConfig:
     """RANSAC reprojection threshold in pixels."""
     min_accumulation: float = 0.9
     """Rendered opacity below which a keypoint's depth is not trusted."""
+    anchors: int = 2
+    """Mapping frames nearest the estimate matched in the first round (0: renders only)."""
+    anchor_max_rot_deg: float = 1.5
+    """An anchor is trusted only if its rendered depth recovers a neighbouring mapping frame's
+    known pose to within this rotation error..."""
+    anchor_max_trans_rel: float = 0.03
+    """...and this translation error over the scene scale."""
 
 
 @dataclass
@@ -94,6 +103,99 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
     return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
 
 
+def _lift_and_solve(query_rgb, K_33, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
+    """Match the query to a source view with known depth (a render at the estimate, or an
+    anchor mapping frame with its rendered depth), lift the source keypoints to 3D and solve
+    PnP. Returns (R, c, inliers, matches, note); R is None when it fails."""
+    h, w = query_rgb.shape[:2]
+    q_uv, s_uv = match(query_rgb, src_rgb, config.ratio)
+    n = len(q_uv)
+    if n < config.min_inliers:
+        return None, None, 0, n, f"{n} matches (< {config.min_inliers})"
+    # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
+    mx, my = (s_uv[:, 0] - 0.5).astype(np.float32), (s_uv[:, 1] - 0.5).astype(np.float32)
+    z = (
+        cv2.remap(
+            src_depth.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        .ravel()
+        .astype(np.float64)
+    )
+    a = cv2.remap(
+        src_acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+    ).ravel()
+    good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
+    if good.sum() < config.min_inliers:
+        return None, None, 0, n, f"{int(good.sum())} matches with reliable depth"
+    X = src_c + (geo.cam_directions(s_uv[good], src_K_33) @ src_R.T) * z[good, None]
+    res = pnp(q_uv[good], X, K_33, w, h, config.max_error_px)
+    if res is None or res[2] < config.min_inliers:
+        return None, None, 0, n, f"PnP found {0 if res is None else res[2]} inliers"
+    return res[0], res[1], res[2], n, None
+
+
+@dataclass
+class Anchor:
+    """A mapping frame near the estimate: its real image and the NeRF's depth at its pose."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    acc: np.ndarray
+    K_33: np.ndarray
+    R_wfc_33: np.ndarray
+    centre_3: np.ndarray
+
+
+def nearest_frames(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
+    """Indices of the k mapping poses nearest the estimate: centre distance over the scene
+    scale plus the angle between viewing directions in radians."""
+    dist = np.linalg.norm(centres_N3 - centre_3, axis=1) / max(scale, 1e-9)
+    cosang = np.clip(R_N33[:, :, 2] @ R_wfc_33[:, 2], -1, 1)
+    return np.argsort(dist + np.arccos(cosang))[:k]
+
+
+class AnchorBank:
+    """The mapping frames as anchors: each frame's real image with the NeRF's depth at its
+    known pose, rendered once when first needed and self-checked: the anchor must recover the
+    known pose of its nearest other mapping frame (rotation and relative translation within
+    the config's bounds). A NeRF whose depth is wrong there recovers the wrong pose, and the
+    anchor is not used."""
+
+    def __init__(self, nerf, image, K_N33, R_N33, centres_N3, config: RefineConfig, log=None):
+        self.nerf, self.image, self.config, self.log = nerf, image, config, log
+        self.K, self.R, self.c = K_N33, R_N33, centres_N3
+        self.scale = geo.scene_scale(centres_N3)
+        self._cache: dict[int, Anchor | None] = {}
+        self.checks: dict[int, tuple[float, float]] = {}
+
+    def trusted(self) -> list[Anchor]:
+        return [a for a in self._cache.values() if a is not None]
+
+    def near(self, R_wfc_33, centre_3) -> list[Anchor]:
+        idx = nearest_frames(R_wfc_33, centre_3, self.R, self.c, self.scale, self.config.anchors)
+        return [a for a in (self.get(int(j)) for j in idx) if a is not None]
+
+    def get(self, j: int) -> Anchor | None:
+        if j not in self._cache:
+            img = self.image(j)
+            h, w = img.shape[:2]
+            _, depth, acc = self.nerf.render_image(self.K[j], self.R[j], self.c[j], w, h)
+            a = Anchor(img, depth, acc, self.K[j], self.R[j], self.c[j])
+            k = int(nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 2)[1])
+            R, c, _, _, _ = _lift_and_solve(
+                self.image(k), self.K[k], img, depth, acc, self.K[j], self.R[j], self.c[j],
+                self.config,
+            )  # fmt: skip
+            rot = np.inf if R is None else geo.rotation_error_deg(R, self.R[k])
+            tr = np.inf if R is None else geo.translation_error(c, self.c[k]) / self.scale
+            ok = rot <= self.config.anchor_max_rot_deg and tr <= self.config.anchor_max_trans_rel
+            self._cache[j], self.checks[j] = (a if ok else None), (rot, tr)
+            if self.log:
+                self.log(f"anchor {j}: self-check {rot:.2f} deg, {tr:.4f} of scale -> "
+                         + ("trusted" if ok else "not used"))  # fmt: skip
+        return self._cache[j]
+
+
 def refine(
     nerf,
     query_rgb: np.ndarray,
@@ -102,53 +204,51 @@ def refine(
     centre_3: np.ndarray,
     config: RefineConfig,
     appearance=None,
+    anchors: list[Anchor] = (),
 ) -> Refinement:
-    """Render-match-PnP rounds. Each new pose must also render closer to the query (NCC) than
-    the pose it replaces; otherwise the previous pose is kept and refinement stops."""
+    """Render-match-PnP rounds from the estimate. A pose replaces the current one only when
+    it renders closer to the query (NCC); otherwise refinement stops.
+
+    With `anchors` (mapping frames near the estimate), the first round also solves PnP
+    against each anchor's real image lifted by its rendered depth: real-to-real matches
+    survive estimates too far off for the render at the estimate to match, and the rounds
+    that follow refine that pose against renders."""
     t0 = time.time()
     h, w = query_rgb.shape[:2]
-    R, c = R_wfc_33, centre_3
-    best = (R, c, 0)  # the last validated pose and its PnP inliers
-    best_score, refined, n_matches, note, inliers = -np.inf, False, 0, None, 0
-    for it in range(config.iterations + 1):
-        rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
-        score = photometric_score(query_rgb, rgb)
-        if it > 0:
-            if score <= best_score:
-                note = "PnP pose renders worse than the pose it would replace"
-                break
-            best, refined, note = (R, c, inliers), True, None
-        best_score = score
-        if it == config.iterations:
-            break
-        render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
-        q_uv, r_uv = match(query_rgb, render, config.ratio)
-        n_matches = len(q_uv)
-        if n_matches < config.min_inliers:
-            note = f"{n_matches} matches (< {config.min_inliers})"
-            break
-        # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
-        mx, my = (r_uv[:, 0] - 0.5).astype(np.float32), (r_uv[:, 1] - 0.5).astype(np.float32)
-        z = (
-            cv2.remap(
-                depth.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-            )
-            .ravel()
-            .astype(np.float64)
+    R, c, inliers = R_wfc_33, centre_3, 0
+    rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
+    score = photometric_score(query_rgb, rgb)
+    refined, n_matches, note = False, 0, None
+    cands = []
+    for a in anchors:
+        Ra, ca, inl, n, _ = _lift_and_solve(
+            query_rgb, K_33, a.rgb, a.depth, a.acc, a.K_33, a.R_wfc_33, a.centre_3, config
         )
-        a = cv2.remap(
-            acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-        ).ravel()
-        good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
-        if good.sum() < config.min_inliers:
-            note = f"{int(good.sum())} matches with reliable depth (< {config.min_inliers})"
+        n_matches = max(n_matches, n)
+        if Ra is not None:
+            cands.append((inl, Ra, ca))
+    if cands:
+        inl, Ra, ca = max(cands, key=lambda t: t[0])
+        out = nerf.render_image(K_33, Ra, ca, w, h, appearance)
+        s = photometric_score(query_rgb, out[0])
+        if s > score:
+            R, c, inliers, score, refined = Ra, ca, inl, s, True
+            rgb, depth, acc = out
+    for _ in range(config.iterations):
+        render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        Rn, cn, inl, n, why = _lift_and_solve(
+            query_rgb, K_33, render, depth, acc, K_33, R, c, config
+        )
+        n_matches = max(n_matches, n)
+        if Rn is None:
+            note = why
             break
-        rays = geo.cam_directions(r_uv[good], K_33) @ best[0].T
-        X = best[1] + rays * z[good, None]
-        res = pnp(q_uv[good], X, K_33, w, h, config.max_error_px)
-        if res is None or res[2] < config.min_inliers:
-            note = f"PnP found {0 if res is None else res[2]} inliers (< {config.min_inliers})"
+        out = nerf.render_image(K_33, Rn, cn, w, h, appearance)
+        s = photometric_score(query_rgb, out[0])
+        if s <= score:
+            note = "PnP pose renders worse than the pose it would replace"
             break
-        R, c, inliers = res
-    R, c, inl = best
-    return Refinement(R, c, refined, inl, n_matches, time.time() - t0, None if refined else note)
+        R, c, inliers, score, refined = Rn, cn, inl, s, True
+        rgb, depth, acc = out
+    note = None if refined else note
+    return Refinement(R, c, refined, inliers, n_matches, time.time() - t0, note)

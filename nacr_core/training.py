@@ -110,6 +110,16 @@ def patch_subrays(model, d_P3, m_P3, R_P33, c_P3, K_P33, s: int, patch: int):
     return o[:, None].expand_as(dirs), dirs, du, dv
 
 
+def rendering_loss(nerf, model, d_P3, m_P3, R_P33, c_P3, K_P33, img_B3HW01, b_P, uv_P2, s: int):
+    """L_R per patch (P,): the s x s rays spread over each patch from its predicted ray,
+    rendered by the frozen NeRF, squared colour error to the image patch (colours in [0, 1]),
+    averaged over the patch. Differentiable in d and m."""
+    o, dirs, du, dv = patch_subrays(model, d_P3, m_P3, R_P33, c_P3, K_P33, s, model.config.patch)
+    rgb, _, _ = nerf.render(o.reshape(-1, 3), dirs.reshape(-1, 3))
+    target = sample_patch_colours(img_B3HW01, b_P, uv_P2, du, dv)
+    return ((rgb.reshape(len(d_P3), -1, 3) - target) ** 2).sum(-1).mean(-1)
+
+
 def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
     """Bilinear image colours (P, S, 3) at patch centre + offsets (pixel coordinates)."""
     H, W = img_B3HW01.shape[-2:]
@@ -225,20 +235,20 @@ def train(
             terms["loss_adv"] = float(l_adv.detach())
         if config.mu > 0:
             k = min(config.render_patches, len(pick))
-            o, dirs, du, dv = patch_subrays(
+            # the photometric target is the un-jittered image (the NeRF renders true colours)
+            l_r = rendering_loss(
+                nerf,
                 model,
                 d[:k],
                 m[:k],
                 R[b_idx[:k]],
                 c[b_idx[:k]],
                 K[b_idx[:k]],
+                clean * 0.25 + 0.45,
+                b_idx[:k],
+                uv[n_idx[:k]],
                 config.render_rays,
-                model.config.patch,
-            )
-            rgb, _, _ = nerf.render(o.reshape(-1, 3), dirs.reshape(-1, 3))
-            # the photometric target is the un-jittered image (the NeRF renders true colours)
-            target = sample_patch_colours(clean * 0.25 + 0.45, b_idx[:k], uv[n_idx[:k]], du, dv)
-            l_r = ((rgb.reshape(k, -1, 3) - target) ** 2).sum(-1).mean()
+            ).mean()
             loss = loss + config.mu * l_r
             terms["loss_r"] = float(l_r.detach())
         opt.zero_grad(set_to_none=True)

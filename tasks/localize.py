@@ -12,6 +12,7 @@ from data_contracts import read_manifest
 from nacr_core import geometry as geo
 from nacr_core import localize, metrics, nerf, presets, refine, regressor
 
+from .base import log
 from .common import frames, seed_of
 from .ingest import IngestScene
 from .nerf import FitNerf
@@ -111,7 +112,7 @@ class LocalizeQueries(_RegressorStage):
 class RefinePoses(_RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
-    CODE_VERSION = 2  # 2: photometric (NCC) validation of every refined pose
+    CODE_VERSION = 3  # 2: NCC validation of refined poses; 3: median depth, anchor frames
     STAGE = "stage2"
     resources = {}
 
@@ -129,6 +130,16 @@ class RefinePoses(_RegressorStage):
         fs = frames(self.upstream_dir("IngestScene"))
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
+        cfg, train = self.config(), fs.select("train")
+        bank = refine.AnchorBank(
+            model,
+            lambda j: fs.image(train[j]),
+            fs.K_N33[train],
+            fs.R_N33[train],
+            fs.centres_N3[train],
+            cfg,
+            log.debug,
+        )
         rows = []
         for i in fs.select("test"):
             fid = fs.frame_ids[i]
@@ -146,7 +157,8 @@ class RefinePoses(_RegressorStage):
                     )
                 )
                 continue
-            ref = refine.refine(model, fs.image(i), fs.K_N33[i], R, c, self.config())
+            anchors = bank.near(R, c)
+            ref = refine.refine(model, fs.image(i), fs.K_N33[i], R, c, cfg, anchors=anchors)
             rows.append(
                 dict(
                     frame_id=fid,
@@ -161,7 +173,14 @@ class RefinePoses(_RegressorStage):
                 )
             )
         dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
-        return {"refined": sum(r["status"] == "refined" for r in rows), "queries": len(rows)}
+        checks = np.array(list(bank.checks.values())).reshape(-1, 2)
+        return {
+            "refined": sum(r["status"] == "refined" for r in rows),
+            "queries": len(rows),
+            "anchors_checked": len(checks),
+            "anchors_trusted": len(bank.trusted()),
+            "anchor_check_median_deg": float(np.median(checks[:, 0])) if len(checks) else None,
+        }
 
 
 class EvaluateScene(_RegressorStage):

@@ -22,6 +22,14 @@ def roots(tmp_path, monkeypatch):
     luigi.task_register.Register.clear_instance_cache()
 
 
+@pytest.fixture(scope="session")
+def sphere_nerf():
+    """A NeRF fitted (once per session) to the analytic spheres scene, with its views."""
+    from spheres import fit_spheres
+
+    return fit_spheres()
+
+
 def shared_scene(name: str) -> Path:
     path = SHARED_DATA / name
     if not path.is_dir():

@@ -5,82 +5,42 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from spheres import SPHERE_NERF, sphere_depth
 
 from nacr_core import geometry as geo
 from nacr_core import nerf
-from nacr_core.demo import look_at
-
-SPHERES = [
-    ((0.0, 0.0, 0.0), 0.5, (0.9, 0.2, 0.1)),
-    ((0.6, 0.3, 0.2), 0.3, (0.1, 0.8, 0.3)),
-    ((-0.5, -0.4, 0.3), 0.25, (0.2, 0.3, 0.9)),
-]
-BACKGROUND = np.array([0.15, 0.15, 0.15])
-
-TINY = nerf.NerfConfig(
-    levels=6,
-    log2_table_size=12,
-    max_resolution=128,
-    hidden=32,
-    proposal_levels=3,
-    proposal_log2_table_size=10,
-    proposal_max_resolution=(64, 128),
-    proposal_samples=(24, 12),
-    nerf_samples=12,
-    steps=400,
-    rays_per_batch=512,
-    log_every=100,
-    eval_rays=512,
-)
 
 
-def sphere_image(K, R, c, w, h):
-    o, d = nerf.pixel_rays(K, R, c, w, h)
-    best = np.full(len(d), np.inf)
-    col = np.tile(BACKGROUND, (len(d), 1))
-    for centre, r, colour in SPHERES:
-        oc = o - centre
-        b = (oc * d).sum(1)
-        disc = b * b - (oc * oc).sum(1) + r * r
-        t = -b - np.sqrt(np.maximum(disc, 0))
-        hit = (disc > 0) & (t > 0) & (t < best)
-        best[hit] = t[hit]
-        col[hit] = colour
-    return (col.reshape(h, w, 3) * 255).round().astype(np.uint8)
-
-
-def ring_views(n, phase=0.0, w=32, h=24):
-    K = geo.intrinsics_matrix(30, 30, w / 2, h / 2)
-    views = nerf.TrainingViews([], [], [], [], [])
-    for i in range(n):
-        a = 2 * np.pi * i / n + phase
-        c = np.array([2.5 * np.cos(a), 2.5 * np.sin(a), 0.6 * np.sin(3 * a)])
-        R = look_at(c, np.zeros(3))
-        views.images.append(sphere_image(K, R, c, w, h))
-        views.K.append(K)
-        views.R_world_from_cam.append(R)
-        views.centres.append(c)
-        views.appearance_ids.append(i)
-    return views
-
-
-def test_fit_beats_constant_colour_on_held_out_views():
-    train, test = ring_views(16), ring_views(4, phase=0.3)
-    model, rows = nerf.fit(train, TINY, seed=0)
-    psnrs, base = [], []
+def test_fit_beats_constant_colour_on_held_out_views(sphere_nerf):
+    model, rows, train, test = sphere_nerf
+    psnrs, base, depth_err = [], [], []
     mean_colour = np.mean([im.reshape(-1, 3).mean(0) for im in train.images], 0) / 255
     for K, R, c, img in zip(test.K, test.R_world_from_cam, test.centres, test.images):
         rgb, depth, acc = model.render_image(K, R, c, 32, 24)
         psnrs.append(nerf.psnr(rgb, img / 255))
         base.append(nerf.psnr(np.broadcast_to(mean_colour, rgb.shape), img / 255))
+        true = sphere_depth(K, R, c, 32, 24)
+        on = np.isfinite(true) & (acc > 0.9)
+        depth_err.append(np.abs(depth[on] - true[on]) / true[on])
     assert np.mean(psnrs) > np.mean(base) + 5, (psnrs, base)
+    # the geometry, not only the colour: median depth on the spheres' pixels
+    assert np.median(np.concatenate(depth_err)) < 0.12
     losses = [r["value"] for r in rows if r["metric"] == "loss"]
     assert losses[-1] < losses[0]
 
 
+def test_median_depth_ignores_the_far_bin():
+    t = torch.tensor([[1.0, 2.0, 3.0, 200.0]])
+    w = torch.tensor([[0.2, 0.6, 0.2]])
+    # the accumulated weight reaches 0.5 halfway through the second bin; the weighted mean
+    # of the midpoints would be 0.2 * 1.5 + 0.6 * 2.5 + 0.2 * 101.5 = 21.8
+    assert float(nerf.median_depth(t, w)) == pytest.approx(2.5)
+    assert float(nerf.median_depth(t, w * 0.5)) == pytest.approx(2.5)  # partial opacity
+
+
 def test_render_gradient_matches_finite_differences():
     torch.manual_seed(0)
-    model = nerf.SceneNerf(dataclasses.replace(TINY, log2_table_size=10), 2).double()
+    model = nerf.SceneNerf(dataclasses.replace(SPHERE_NERF, log2_table_size=10), 2).double()
     with torch.no_grad():  # a non-trivial field
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.3)
@@ -124,7 +84,7 @@ def test_contraction():
 
 
 def test_save_load_renders_identically(tmp_path):
-    model = nerf.SceneNerf(TINY, 3, centre_3=(1.0, 2.0, 3.0), scale=0.5)
+    model = nerf.SceneNerf(SPHERE_NERF, 3, centre_3=(1.0, 2.0, 3.0), scale=0.5)
     model.save(tmp_path / "n.pt")
     back = nerf.SceneNerf.load(tmp_path / "n.pt")
     K = geo.intrinsics_matrix(20, 20, 8, 6)

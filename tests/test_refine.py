@@ -73,3 +73,57 @@ def test_localize_recovers_the_pose_from_known_rays():
         assert geo.rotation_error_deg(loc.R_world_from_cam_33, R) < 1e-4  # arccos floor
         assert geo.translation_error(loc.centre_3, c) < 1e-6
         assert loc.inliers > 0.6 * len(model.uv)
+
+
+class WrongDepth(demo.AnalyticRenderer):
+    """The demo room with every depth 15% too long: geometry a NeRF could get wrong."""
+
+    def render_image(self, *args, **kwargs):
+        rgb, depth, acc = super().render_image(*args, **kwargs)
+        return rgb, depth * 1.15, acc
+
+
+def anchor_scene(renderer_cls):
+    cfg = demo.DemoConfig(width=192, height=144)
+    K = demo.intrinsics(cfg)
+    rng = np.random.default_rng(3)
+    mapping = demo.trajectory(rng, 24, phase=0.0, radius=0.6, height=1.3)
+    renderer = renderer_cls(cfg.seed)
+    imgs = [
+        (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
+        for R, c in mapping
+    ]
+    bank = refine.AnchorBank(
+        renderer,
+        lambda j: imgs[j],
+        np.array([K] * len(mapping)),
+        np.array([R for R, _ in mapping]),
+        np.array([c for _, c in mapping]),
+        refine.RefineConfig(),
+    )
+    return cfg, K, renderer, bank, mapping
+
+
+def test_anchors_recover_a_pose_too_far_off_for_the_render_alone():
+    cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
+    R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
+    query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
+    R0 = R @ geo.rotation_from_axis_angle(np.deg2rad(30) * np.array([0.0, 1.0, 0.0]))
+    c0 = c + np.array([1.0, -0.6, 0.3]) * 0.3 / np.linalg.norm([1.0, -0.6, 0.3])  # 30 cm off
+    alone = refine.refine(renderer, query, K, R0, c0, refine.RefineConfig(anchors=0))
+    assert geo.rotation_error_deg(alone.R_world_from_cam_33, R) > 1.0  # the render alone fails
+    out = refine.refine(
+        renderer, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0)
+    )
+    assert out.refined, out.note
+    assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
+    assert geo.translation_error(out.centre_3, c) < 0.002
+    # exact depth: every anchor passes its self-check (errors are SIFT's at 192 px)
+    assert len(bank.trusted()) == len(bank.checks) > 0
+
+
+def test_anchor_self_check_rejects_wrong_depth():
+    _, _, _, bank, mapping = anchor_scene(WrongDepth)
+    R, c = mapping[3]
+    assert bank.near(R, c) == []  # depth 15% off: no anchor recovers its neighbour's pose
+    assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks.values())

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from nacr_core import datasets, demo, regressor, training
 from nacr_core import geometry as geo
@@ -118,3 +119,64 @@ def test_reference_selection_picks_one_frame_per_pose_cluster():
     picks, clusters = regressor.select_references(R, centres, 3, seed=0)
     assert sorted(p // 10 for p in picks) == [0, 1, 2]
     assert list(clusters) == [0, 1, 2]
+
+
+def test_rendering_loss_moves_a_perturbed_ray_towards_the_true_one(sphere_nerf):
+    """L_R through the frozen NeRF of the analytic spheres: rays of patches on colour edges,
+    moved 1.5 px across the edge (along the edge there is no photometric signal), descend the
+    rendering loss back towards the true rays."""
+    nerf_model, _, _, test = sphere_nerf
+    for p in nerf_model.parameters():
+        p.requires_grad_(False)
+    cfg = regressor.RegressorConfig(patch=8, width=16, hidden=16, mappers=1, references=0)
+    model = regressor.RayRegressor(cfg, np.zeros(3), 1.0)  # world frame = normalised frame
+    f = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
+    K, R, c, img = (
+        f(x) for x in (test.K[0], test.R_world_from_cam[0], test.centres[0], test.images[0])
+    )
+    uv = f(geo.patch_centres(32, 24, 4))
+    P = len(uv)
+    image = (img / 255.0).permute(2, 0, 1)[None]
+
+    def loss(offset_P2):  # rays through the camera centre at pixel uv + offset
+        d = F.normalize(
+            torch.cat([uv + offset_P2, torch.ones(P, 1)], 1) @ torch.linalg.inv(K).T @ R.T, dim=-1
+        )
+        m = torch.cross(c.expand(P, 3), d, dim=-1)
+        Ps = lambda x: x.expand(P, *x.shape)  # noqa: E731
+        return training.rendering_loss(
+            nerf_model,
+            model,
+            d,
+            m,
+            Ps(R),
+            Ps(c),
+            Ps(K),
+            image,
+            torch.zeros(P, dtype=torch.long),
+            uv,
+            3,
+        )
+
+    # edge normal per patch: the dominant eigenvector of the structure tensor of the image
+    gy, gx = np.gradient(test.images[0].astype(float).mean(-1) / 255)
+    normals, strength = [], []
+    for u, v in uv.numpy().astype(int):
+        win = (slice(v - 4, v + 4), slice(u - 4, u + 4))
+        a, b, cc = (gx[win] ** 2).sum(), (gx[win] * gy[win]).sum(), (gy[win] ** 2).sum()
+        w, V = np.linalg.eigh(np.array([[a, b], [b, cc]]))
+        normals.append(V[:, 1])
+        strength.append(w[1])
+    edge = torch.as_tensor(np.array(strength) > 0.05)
+    assert edge.sum() >= 10
+    sign = f(np.random.default_rng(0).choice([-1.0, 1.0], P))[:, None]
+    start = 1.5 * f(np.array(normals)) * sign
+    offset = start.clone().requires_grad_(True)
+    opt = torch.optim.Adam([offset], lr=0.05)
+    for _ in range(40):
+        opt.zero_grad()
+        loss(offset)[edge].sum().backward()
+        opt.step()
+    before, after = start.norm(dim=-1)[edge], offset.detach().norm(dim=-1)[edge]
+    assert torch.median(after) < 0.5 * torch.median(before), after
+    assert (after < before).float().mean() > 0.7
