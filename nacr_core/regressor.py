@@ -134,7 +134,8 @@ class Da3Backbone(nn.Module):
                 f"da3 checkpoint has patch {self.vit.config.patch}, but the "
                 f"regressor is configured with patch {config.patch}"
             )
-        n_frozen = self.vit.config.depth - config.trainable_blocks
+        self.config_trainable = config.trainable_blocks
+        n_frozen = self.frozen_blocks
         for name, p in self.vit.named_parameters():
             trainable = name.startswith("norm.") or any(
                 name.startswith(f"blocks.{i}.") for i in range(n_frozen, self.vit.config.depth)
@@ -144,10 +145,29 @@ class Da3Backbone(nn.Module):
         self.proj = nn.Linear(D, config.width)
         self.global_proj = nn.Linear(D, config.width)
 
-    def forward(self, img_B3HW, ref_R3HW):
+    @property
+    def frozen_blocks(self) -> int:
+        return self.vit.config.depth - self.config_trainable
+
+    @torch.no_grad()
+    def frozen_state(self, img_B3HW, ref_R3HW):
+        """What the frozen blocks compute for [references..., image]: a function of the image
+        alone (the references are fixed), so training computes it once per image (ACE's
+        cached encoder output). Tensors (B, ...), detached."""
         B = img_B3HW.shape[0]
         views = torch.cat([ref_R3HW[None].expand(B, -1, -1, -1, -1), img_B3HW[:, None]], 1)
-        feats, cam = self.vit(views)[0]  # (B, S, N, 2D), (B, S, 2D)
+        x, local_x, _, _ = self.vit.run(self.vit.embed(views), 0, self.frozen_blocks)[0]
+        return x, local_x
+
+    def forward(self, img_B3HW, ref_R3HW, cached=None):
+        """`cached`: (x, local_x) from `frozen_state` for these images (skips the frozen
+        blocks; identical result)."""
+        if cached is None:
+            cached = self.frozen_state(img_B3HW, ref_R3HW)
+        p = self.vit.config.patch
+        h, w = img_B3HW.shape[-2] // p, img_B3HW.shape[-1] // p
+        _, out = self.vit.run((*cached, h, w), self.frozen_blocks, self.vit.config.depth, (-1,))
+        feats, cam = out[self.vit.config.depth - 1]  # (B, S, N, 2D), (B, S, 2D)
         tok = self.proj(feats)
         return tok[:, -1], self.global_proj(cam[:, -1]), tok[:, :-1], feats[:, -1]
 
@@ -227,20 +247,36 @@ class RayRegressor(nn.Module):
     def tokens(self, img_B3HW):
         return self.backbone(img_B3HW)
 
-    def features(self, img_B3HW):
-        """Per-patch decoder inputs (B, N, C), the early backbone features and patch uv."""
+    def _crop(self, img_B3HW):
+        """The image cropped to whole patches, and the reference images at that size."""
+        p = self.config.patch
+        H, W = img_B3HW.shape[-2:]
+        img = img_B3HW[:, :, : H // p * p, : W // p * p]
+        ref_img = self.ref_images
+        if self.config.references and ref_img.shape[-2:] != img.shape[-2:]:
+            ref_img = F.interpolate(
+                ref_img, size=img.shape[-2:], mode="bilinear", align_corners=False
+            )
+        return img, ref_img if self.config.references else img[:0]
+
+    @property
+    def caches_frozen(self) -> bool:
+        """Whether the backbone has frozen blocks whose output training can cache."""
+        return hasattr(self.backbone, "frozen_state")
+
+    def frozen_state(self, img_B3HW):
+        """The frozen blocks' output for these images (see Da3Backbone.frozen_state)."""
+        return self.backbone.frozen_state(*self._crop(img_B3HW))
+
+    def features(self, img_B3HW, cached=None):
+        """Per-patch decoder inputs (B, N, C), the early backbone features and patch uv.
+        `cached`: the images' `frozen_state`, where the backbone has one."""
         B, _, H, W = img_B3HW.shape
         p = self.config.patch
         nv, nu = H // p, W // p
-        img = img_B3HW[:, :, : nv * p, : nu * p]
-        ref_img = self.ref_images
-        if self.config.references and ref_img.shape[-2:] != (nv * p, nu * p):
-            ref_img = F.interpolate(
-                ref_img, size=(nv * p, nu * p), mode="bilinear", align_corners=False
-            )
+        img, ref_img = self._crop(img_B3HW)
         if getattr(self.backbone, "joint_views", False):
-            refs = ref_img if self.config.references else img[:0]
-            tok, glob, ref_tok, early = self.backbone(img, refs)  # ref_tok (B, R, N, D)
+            tok, glob, ref_tok, early = self.backbone(img, ref_img, cached)  # ref (B, R, N, D)
         else:
             tok, glob, early = self.tokens(img)
             if self.config.references:

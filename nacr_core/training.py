@@ -6,9 +6,10 @@ the predicted ray are rendered by the frozen scene NeRF and compared with the im
 gradient flows through the NeRF into the predicted ray.
 
 Gradient decorrelation: each step draws its patches at random from several images (real and
-rendered), so that one step's patches are not one image's correlated neighbourhood; with the
-weights-free backbone the whole network trains, so features cannot be cached once as ACE does
-with a frozen encoder (that buffer applies to frozen-backbone variants).
+rendered), so that one step's patches are not one image's correlated neighbourhood. With the
+`da3` backbone, what the frozen blocks compute is cached once per image (ACE's buffer of encoder
+outputs) and only the trainable last blocks and the head run per step; the weights-free `cnn`
+backbone trains whole, so it has nothing frozen to cache.
 """
 
 from __future__ import annotations
@@ -57,7 +58,12 @@ class TrainConfig:
     """Steps between progress lines / log rows."""
     colour_jitter: float = 0.2
     """Per-image random channel gains in 1 +- jitter and offsets in +- jitter / 2 (robustness
-    to lighting changes between mapping and query); 0 disables."""
+    to lighting changes between mapping and query); 0 disables. Not applied where frozen
+    features are cached (they are of the unjittered image)."""
+    cache_frozen: bool = True
+    """With a partly frozen backbone (`da3`), compute the frozen blocks once per image and
+    train the rest on the cache (ACE's buffer of encoder outputs); identical results, less
+    compute per step."""
 
 
 @dataclass
@@ -196,24 +202,37 @@ def train(
     if synthetic is not None and len(synthetic.images) and config.synthetic_per_step:
         sets.append((synthetic, config.synthetic_per_step, 0.0))
     tens = {id(s): [image_tensor(im) for im in s.images] for s, _, _ in sets}
+    cache = None
+    if config.cache_frozen and model.caches_frozen:
+        with torch.no_grad():  # what the frozen blocks compute, once per image
+            cache = {
+                k: [model.frozen_state(t[None].to(device)) for t in ts] for k, ts in tens.items()
+            }
+        (progress or log.info)(
+            f"cached the frozen blocks' output of {sum(map(len, tens.values()))} images"
+        )
     rows, t0 = [], time.time()
     acc: dict[str, list[float]] = {}
     for step in range(1, config.steps + 1):
-        imgs, Ks, Rs, cs, labels = [], [], [], [], []
+        imgs, Ks, Rs, cs, labels, cached = [], [], [], [], [], []
         for s, n, label in sets:
             for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
                 imgs.append(tens[id(s)][i])
+                if cache is not None:
+                    cached.append(cache[id(s)][i])
                 Ks.append(s.K[i])
                 Rs.append(s.R[i])
                 cs.append(s.centres[i])
                 labels.append(label)
         batch = clean = torch.stack(imgs).to(device)
-        if config.colour_jitter > 0:
+        if config.colour_jitter > 0 and cache is None:
             batch = jitter_colours(batch, config.colour_jitter, rng)
         K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
-        x, early, uv = model.features(batch)
+        if cache is not None:
+            cached = tuple(torch.cat(parts) for parts in zip(*cached))
+        x, early, uv = model.features(batch, cached or None)
         B, N, C = x.shape
         d_gt, m_gt = gt_rays(model, K, R, c, uv)
         pick = torch.as_tensor(

@@ -185,21 +185,35 @@ class DA3Vit(nn.Module):
     def forward(self, views_BS3HW: torch.Tensor, layers=(-1,)):
         """Tokens of every view. Returns, per requested layer, (patch features (B, S, N, 2D),
         camera token (B, S, 2D)); view 0 is the reference view."""
+        _, out = self.run(self.embed(views_BS3HW), 0, self.config.depth, layers)
+        return [out[i % self.config.depth] for i in layers]
+
+    def embed(self, views_BS3HW: torch.Tensor):
+        """The state before block 0: (tokens (B, S, 1+N, D), last local tokens, grid h, w)."""
         B, S, _, H, W = views_BS3HW.shape
         c = self.config
         h, w = H // c.patch, W // c.patch
         x = self.patch_embed(views_BS3HW.reshape(B * S, 3, H, W))
         x = torch.cat([self.cls_token.expand(B * S, -1, -1), x], 1)
-        x = x + self._pos_embed(h, w)
-        x = x.reshape(B, S, 1 + h * w, c.dim)
+        x = (x + self._pos_embed(h, w)).reshape(B, S, 1 + h * w, c.dim)
+        return x, x, h, w
+
+    def run(self, state, start: int, stop: int, layers=()):
+        """Blocks start..stop-1 on a state from `embed` or an earlier `run`: the frozen first
+        blocks can run once and be cached, the trainable rest on every step. Returns the new
+        state and {layer: (patch features, camera token)} for the wanted layers run."""
+        x, local_x, h, w = state
+        B, S = x.shape[:2]
+        c = self.config
         yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
         patch_pos = torch.stack([yy, xx], -1).reshape(1, h * w, 2).to(x.device) + 1
         special = torch.zeros(1, 1, 2, dtype=patch_pos.dtype, device=x.device)
         pos_local = torch.cat([special, patch_pos], 1)  # (1, 1+N, 2)
         pos_global = torch.cat([special, torch.ones_like(patch_pos)], 1)
         wanted = {i % c.depth for i in layers}
-        out, local_x = {}, x
-        for i, blk in enumerate(self.blocks):
+        out = {}
+        for i in range(start, stop):
+            blk = self.blocks[i]
             use_rope = c.rope_start != -1 and i >= c.rope_start
             if c.alt_start != -1 and i == c.alt_start:
                 cam = torch.cat(
@@ -221,7 +235,7 @@ class DA3Vit(nn.Module):
             if i in wanted:
                 feats = torch.cat([local_x, self.norm(x)], -1)
                 out[i] = (feats[:, :, 1:], torch.cat([local_x[:, :, 0], x[:, :, 0]], -1))
-        return [out[i % c.depth] for i in layers]
+        return (x, local_x, h, w), out
 
 
 def strip_prefix(state: dict) -> dict:

@@ -90,3 +90,40 @@ def test_regressor_with_da3_backbone(tmp_path):
         back.predict(regressor.image_tensor(imgs[2])[None]),
     ):
         assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_cached_frozen_blocks_give_identical_training(tmp_path):
+    """ACE-style cache: the frozen blocks run once per image; features and a short training
+    run are the same as recomputing them every step."""
+    torch.manual_seed(1)
+    vit = DA3Vit(VitConfig(dim=64, heads=1, depth=6, alt_start=2, qknorm_start=2, rope_start=2))
+    state = {k: v + 0.02 * torch.randn_like(v) for k, v in vit.state_dict().items()}
+    cfg = regressor.RegressorConfig(
+        backbone="da3", patch=14, width=16, hidden=16, mappers=1, references=2
+    )
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 255, (42, 56, 3), dtype=np.uint8) for _ in range(4)]
+    real = training.TrainingImages(
+        imgs,
+        np.repeat((np.eye(3) * [50, 50, 1] + [[0, 0, 28], [0, 0, 21], [0, 0, 0]])[None], 4, 0),
+        np.repeat(np.eye(3)[None], 4, 0),
+        rng.normal(size=(4, 3)),
+    )
+
+    def run(cache):
+        torch.manual_seed(0)
+        model = regressor.RayRegressor(cfg, real.centres.mean(0), 1.0, backbone_state=state)
+        model.set_references(torch.stack([regressor.image_tensor(imgs[i]) for i in (0, 1)]))
+        x = regressor.image_tensor(imgs[2])[None]
+        with torch.no_grad():
+            feats = model.features(x, model.frozen_state(x) if cache else None)[0]
+        tc = training.TrainConfig(
+            steps=3, real_per_step=2, synthetic_per_step=0, patches_per_step=16,
+            log_every=1, colour_jitter=0.0, cache_frozen=cache,
+        )  # fmt: skip
+        rows = training.train(model, real, None, tc, progress=lambda _: None)
+        return feats, [r["value"] for r in rows if r["metric"] == "loss"]
+
+    (f0, l0), (f1, l1) = run(False), run(True)
+    assert torch.allclose(f0, f1, atol=1e-5)
+    assert np.allclose(l0, l1, rtol=1e-4) and len(l0) == 3
