@@ -2,7 +2,7 @@
 peer, ablations and scaling. Prints JSON lines and a table.
 
     python -m bench.run [--scenes demo fox temple_ring] [--preset cpu] [--ablations]
-                        [--scaling] [--out bench-artifacts]
+                        [--scaling] [--scaling-preset P] [--out bench-artifacts]
 
 demo is generated under <out>/data; the real scenes are read from ../shared/data.
 """
@@ -160,6 +160,7 @@ def run_scaling(preset: str, out: Path) -> list[dict]:
         rows.append(
             {
                 "bench": "scaling",
+                "preset": preset,
                 "factor": factor,
                 "mapping_frames": base.frames_per_sequence * factor * base.mapping_sequences,
                 "map_s": sum(m["duration_s"] for m in ms),
@@ -190,6 +191,9 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--out", default="bench-artifacts", type=Path)
     ap.add_argument("--ablations", action="store_true", help="the component table, per scene")
     ap.add_argument("--scaling", action="store_true", help="demo with 1x, 2x, 4x frames")
+    ap.add_argument(
+        "--scaling-preset", default=None, help="preset of the scaling rows (default: --preset)"
+    )
     args = ap.parse_args(argv)
     rows = [run_solver()]
     for scene in args.scenes:
@@ -208,7 +212,7 @@ def main(argv=None) -> list[dict]:
                 rows.append(r)
                 print(json.dumps(r), flush=True)
     if args.scaling:
-        for r in run_scaling(args.preset, args.out):
+        for r in run_scaling(args.scaling_preset or args.preset, args.out):
             rows.append(r)
             print(json.dumps(r), flush=True)
     scenes = [r for r in rows if r["bench"] == "scene"]
@@ -219,6 +223,8 @@ def main(argv=None) -> list[dict]:
             [
                 "scene",
                 "heldout_psnr",
+                "FitNerf_s",
+                "FitNerf_peak_mb",
                 "map_s",
                 "map_peak_mb",
                 "crr_median_rot_deg",
@@ -255,7 +261,15 @@ def main(argv=None) -> list[dict]:
             "\n"
             + table(
                 sc,
-                ["factor", "mapping_frames", "map_s", "map_peak_mb", "time_ratio", "memory_ratio"],
+                [
+                    "preset",
+                    "factor",
+                    "mapping_frames",
+                    "map_s",
+                    "map_peak_mb",
+                    "time_ratio",
+                    "memory_ratio",
+                ],
             )
         )
     return rows
