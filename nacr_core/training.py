@@ -60,10 +60,6 @@ class TrainConfig:
     """Per-image random channel gains in 1 +- jitter and offsets in +- jitter / 2 (robustness
     to lighting changes between mapping and query); 0 disables. Not applied where frozen
     features are cached (they are of the unjittered image)."""
-    cache_frozen: bool = True
-    """With a partly frozen backbone (`da3`), compute the frozen blocks once per image and
-    train the rest on the cache (ACE's buffer of encoder outputs); identical results, less
-    compute per step."""
 
 
 @dataclass
@@ -185,8 +181,13 @@ def train(
     seed: int = 0,
     nerf=None,
     progress=None,
+    cache_frozen: bool = True,
 ) -> list[dict]:
-    """Train `model` in place for one stage; returns log rows (step, seconds, metric, value)."""
+    """Train `model` in place for one stage; returns log rows (step, seconds, metric, value).
+
+    `cache_frozen`: with a partly frozen backbone (`da3`), compute the frozen blocks once per
+    image and train the rest on that cache (ACE's buffer of encoder outputs): the same result
+    with less compute per step, so it is an operational switch, not part of any version."""
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     model.train()
@@ -203,7 +204,7 @@ def train(
         sets.append((synthetic, config.synthetic_per_step, 0.0))
     tens = {id(s): [image_tensor(im) for im in s.images] for s, _, _ in sets}
     cache = None
-    if config.cache_frozen and model.caches_frozen:
+    if cache_frozen and model.caches_frozen:
         with torch.no_grad():  # what the frozen blocks compute, once per image
             cache = {
                 k: [model.frozen_state(t[None].to(device)) for t in ts] for k, ts in tens.items()
