@@ -29,6 +29,10 @@ class RefineConfig:
     """Rendered opacity below which a keypoint's depth is not trusted."""
     anchors: int = 2
     """Mapping frames nearest the estimate matched in the first round (0: renders only)."""
+    joint_anchors: bool = False
+    """Solve every render round's PnP jointly with the anchors' 2D-3D matches (demo at `cpu`:
+    median 0.38 deg / 1.23% of scale against 0.39 deg / 1.33% without; off by default until
+    measured on more scenes)."""
     anchor_max_rot_deg: float = 1.5
     """An anchor is trusted only if its rendered depth recovers a neighbouring mapping frame's
     known pose to within this rotation error..."""
@@ -103,15 +107,15 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
     return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
 
 
-def _lift_and_solve(query_rgb, K_33, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
-    """Match the query to a source view with known depth (a render at the estimate, or an
-    anchor mapping frame with its rendered depth), lift the source keypoints to 3D and solve
-    PnP. Returns (R, c, inliers, matches, note); R is None when it fails."""
-    h, w = query_rgb.shape[:2]
+def correspondences(query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
+    """2D-3D matches of the query to a source view with known depth (a render at the estimate,
+    or an anchor mapping frame with its rendered depth): SIFT matches whose source keypoint is
+    lifted to 3D. Returns (query uv (M, 2), world points (M, 3), SIFT matches, note)."""
+    none = np.zeros((0, 2)), np.zeros((0, 3))
     q_uv, s_uv = match(query_rgb, src_rgb, config.ratio)
     n = len(q_uv)
     if n < config.min_inliers:
-        return None, None, 0, n, f"{n} matches (< {config.min_inliers})"
+        return *none, n, f"{n} matches (< {config.min_inliers})"
     # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
     mx, my = (s_uv[:, 0] - 0.5).astype(np.float32), (s_uv[:, 1] - 0.5).astype(np.float32)
     z = (
@@ -126,12 +130,31 @@ def _lift_and_solve(query_rgb, K_33, src_rgb, src_depth, src_acc, src_K_33, src_
     ).ravel()
     good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
     if good.sum() < config.min_inliers:
-        return None, None, 0, n, f"{int(good.sum())} matches with reliable depth"
+        return *none, n, f"{int(good.sum())} matches with reliable depth"
     X = src_c + (geo.cam_directions(s_uv[good], src_K_33) @ src_R.T) * z[good, None]
-    res = pnp(q_uv[good], X, K_33, w, h, config.max_error_px)
+    return q_uv[good], X, n, None
+
+
+def solve(q_uv, X, K_33, width, height, config):
+    """PnP on 2D-3D matches: (R, c, inliers, note); R is None when it fails."""
+    if len(q_uv) < config.min_inliers:
+        return None, None, 0, f"{len(q_uv)} matches with reliable depth"
+    res = pnp(q_uv, X, K_33, width, height, config.max_error_px)
     if res is None or res[2] < config.min_inliers:
-        return None, None, 0, n, f"PnP found {0 if res is None else res[2]} inliers"
-    return res[0], res[1], res[2], n, None
+        return None, None, 0, f"PnP found {0 if res is None else res[2]} inliers"
+    return (*res, None)
+
+
+def _lift_and_solve(query_rgb, K_33, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
+    """`correspondences` then `solve`: (R, c, inliers, matches, note)."""
+    h, w = query_rgb.shape[:2]
+    q_uv, X, n, note = correspondences(
+        query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config
+    )
+    if note:
+        return None, None, 0, n, note
+    R, c, inl, note = solve(q_uv, X, K_33, w, h, config)
+    return R, c, inl, n, note
 
 
 @dataclass
@@ -219,14 +242,17 @@ def refine(
     rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
     score = photometric_score(query_rgb, rgb)
     refined, n_matches, note = False, 0, None
-    cands = []
+    cands, fixed = [], (np.zeros((0, 2)), np.zeros((0, 3)))
     for a in anchors:
-        Ra, ca, inl, n, _ = _lift_and_solve(
-            query_rgb, K_33, a.rgb, a.depth, a.acc, a.K_33, a.R_wfc_33, a.centre_3, config
+        q_uv, X, n, why = correspondences(
+            query_rgb, a.rgb, a.depth, a.acc, a.K_33, a.R_wfc_33, a.centre_3, config
         )
         n_matches = max(n_matches, n)
+        Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config) if not why else (None,) * 4
         if Ra is not None:
             cands.append((inl, Ra, ca))
+            if config.joint_anchors:  # world points of an anchor that solved: kept for later
+                fixed = (np.concatenate([fixed[0], q_uv]), np.concatenate([fixed[1], X]))
     if cands:
         inl, Ra, ca = max(cands, key=lambda t: t[0])
         out = nerf.render_image(K_33, Ra, ca, w, h, appearance)
@@ -234,14 +260,19 @@ def refine(
         if s > score:
             R, c, inliers, score, refined = Ra, ca, inl, s, True
             rgb, depth, acc = out
+        else:
+            fixed = (np.zeros((0, 2)), np.zeros((0, 3)))
     for _ in range(config.iterations):
         render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
-        Rn, cn, inl, n, why = _lift_and_solve(
-            query_rgb, K_33, render, depth, acc, K_33, R, c, config
-        )
+        q_uv, X, n, why = correspondences(query_rgb, render, depth, acc, K_33, R, c, config)
         n_matches = max(n_matches, n)
-        if Rn is None:
+        if why:
             note = why
+            break
+        Rn, cn, inl, note = solve(
+            np.concatenate([q_uv, fixed[0]]), np.concatenate([X, fixed[1]]), K_33, w, h, config
+        )
+        if Rn is None:
             break
         out = nerf.render_image(K_33, Rn, cn, w, h, appearance)
         s = photometric_score(query_rgb, out[0])

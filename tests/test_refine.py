@@ -1,6 +1,7 @@
 """NPR refinement against exactly known geometry, and CRR localization on known rays."""
 
 import numpy as np
+import pytest
 import torch
 
 from nacr_core import demo, localize, refine
@@ -104,7 +105,8 @@ def anchor_scene(renderer_cls):
     return cfg, K, renderer, bank, mapping
 
 
-def test_anchors_recover_a_pose_too_far_off_for_the_render_alone():
+@pytest.mark.parametrize("joint", [False, True])
+def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
     cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
     query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
