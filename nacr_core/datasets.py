@@ -6,6 +6,7 @@ Every reader converts on the way in to one canonical form: OpenCV camera axes, w
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import re
@@ -93,12 +94,15 @@ def source_files(scene_dir: Path) -> list[Path]:
 
 
 def fingerprint(scene_dir: Path) -> dict:
-    """Relative path, size and mtime of every source file: a change re-keys the artifacts."""
+    """Relative path, size and content hash (BLAKE2b) of every source file: changed content
+    re-keys the artifacts; a fresh copy of the same data (new mtimes) does not."""
     scene_dir = Path(scene_dir)
-    return {
-        str(p.relative_to(scene_dir)): [p.stat().st_size, p.stat().st_mtime_ns]
-        for p in source_files(scene_dir)
-    }
+    out = {}
+    for p in source_files(scene_dir):
+        with open(p, "rb") as f:
+            digest = hashlib.file_digest(f, "blake2b").hexdigest()[:32]
+        out[str(p.relative_to(scene_dir))] = [p.stat().st_size, digest]
+    return out
 
 
 def load_scene(scene_dir: Path, query_every: int = 8) -> Scene:

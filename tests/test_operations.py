@@ -14,6 +14,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+import imageio.v3 as imageio
 import luigi
 
 import pipeline
@@ -45,6 +46,12 @@ def env_for(data: Path, art: Path, **extra) -> dict:
     }
 
 
+def change_one_pixel(path):
+    img = imageio.imread(path)
+    img[0, 0] = 255 - img[0, 0]
+    imageio.imwrite(path, img)
+
+
 def test_remap_runs_nothing_when_unchanged_and_only_the_changed_scene(roots):
     data, art = roots
     demo.generate(data / "a", TINY_DEMO)
@@ -56,7 +63,11 @@ def test_remap_runs_nothing_when_unchanged_and_only_the_changed_scene(roots):
     assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
     assert manifests(art) == first  # no task ran
     img = sorted((data / "b" / "train" / "rgb").iterdir())[0]
-    os.utime(img, ns=(time.time_ns(), time.time_ns()))
+    os.utime(img, ns=(time.time_ns(), time.time_ns()))  # a fresh copy of the same data
+    luigi.task_register.Register.clear_instance_cache()
+    assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
+    assert manifests(art) == first  # content, not mtimes, keys the artifacts
+    change_one_pixel(img)
     luigi.task_register.Register.clear_instance_cache()
     assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
     after = manifests(art)
@@ -135,7 +146,7 @@ def test_retention_keeps_exactly_what_latest_needs(roots):
     assert luigi.build([t1], local_scheduler=True, log_level="WARNING")
     old = {t.artifact_dir for t in _chain(t1)}
     img = sorted((data / "demo" / "train" / "rgb").iterdir())[0]
-    os.utime(img, ns=(time.time_ns(), time.time_ns()))  # new data: every stage re-keys
+    change_one_pixel(img)  # new data: every stage re-keys
     luigi.task_register.Register.clear_instance_cache()
     t2 = pipeline.TrainStage1(scene="demo")
     assert luigi.build([t2], local_scheduler=True, log_level="WARNING")
