@@ -2,7 +2,8 @@
 peer, ablations and scaling. Prints JSON lines and a table.
 
     python -m bench.run [--scenes demo fox temple_ring] [--preset cpu] [--ablations]
-                        [--scaling] [--scaling-preset P] [--out bench-artifacts]
+                        [--scaling] [--scaling-preset P] [--skip-scene-rows]
+                        [--out bench-artifacts]
 
 demo is generated under <out>/data; the real scenes are read from ../shared/data.
 """
@@ -96,6 +97,42 @@ def run_scene(scene: str, preset: str, out: Path, params: dict | None = None) ->
     row["map_s"] = sum(stages[s]["duration_s"] for s in STAGES[:7])
     row["map_peak_mb"] = max(stages[s].get("peak_rss_mb") or 0 for s in STAGES[:7])
     return row
+
+
+def run_ablation(scene: str, preset: str, out: Path, params: dict) -> dict:
+    """CRR accuracy of one ablation variant: the components in the paper's table are the
+    regressor's, so the variant runs to LocalizeQueries (NPR is left out, it would refine
+    every variant's poses with the same NeRF)."""
+    from nacr_core import geometry as geo
+    from nacr_core import metrics
+    from tasks.common import frames
+    from tasks.localize import LocalizeQueries, read_poses
+
+    with roots(data_root_for(scene, out), out / "artifacts", preset):
+        task = LocalizeQueries(scene=scene, **params)
+        t0 = time.time()
+        if not luigi.build([task], local_scheduler=True, log_level="WARNING"):
+            raise RuntimeError(f"ablation {params} failed for {scene}")
+        fs = frames(task.upstream_dir("IngestScene"))
+        poses = read_poses(task.artifact_dir / "poses.parquet")
+    train, test = fs.select("train"), fs.select("test")
+    fids = [fs.frame_ids[i] for i in test]
+    e = metrics.pose_errors(
+        fids,
+        [poses[f][1] for f in fids],
+        [poses[f][2] for f in fids],
+        fs.R_N33[test],
+        fs.centres_N3[test],
+    )
+    secs = float(np.mean([poses[f][3]["seconds"] for f in fids]))
+    s = metrics.summarise(e, geo.scene_scale(fs.centres_N3[train]), False, secs)
+    return {
+        "bench": "ablation",
+        "scene": scene,
+        "preset": preset,
+        "wall_s": time.time() - t0,
+        **{f"crr_{k}": s[k] for k in METRIC_KEYS},
+    }
 
 
 def run_classical(scene: str, preset: str, out: Path) -> dict:
@@ -192,6 +229,9 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--ablations", action="store_true", help="the component table, per scene")
     ap.add_argument("--scaling", action="store_true", help="demo with 1x, 2x, 4x frames")
     ap.add_argument(
+        "--skip-scene-rows", action="store_true", help="only the ablation / scaling rows"
+    )
+    ap.add_argument(
         "--scaling-preset", default=None, help="preset of the scaling rows (default: --preset)"
     )
     args = ap.parse_args(argv)
@@ -200,15 +240,16 @@ def main(argv=None) -> list[dict]:
         if scene != "demo" and not (SHARED / scene).is_dir():
             print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
             continue
-        row = run_scene(scene, args.preset, args.out)
-        row.update(run_classical(scene, args.preset, args.out))
-        row["bench"] = "scene"
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        if not args.skip_scene_rows:
+            row = run_scene(scene, args.preset, args.out)
+            row.update(run_classical(scene, args.preset, args.out))
+            row["bench"] = "scene"
+            rows.append(row)
+            print(json.dumps(row), flush=True)
         if args.ablations:
             for name, params in ABLATIONS.items():
-                r = run_scene(scene, args.preset, args.out, params)
-                r.update(bench="ablation", variant=name)
+                r = run_ablation(scene, args.preset, args.out, params)
+                r["variant"] = name
                 rows.append(r)
                 print(json.dumps(r), flush=True)
     if args.scaling:
@@ -250,8 +291,8 @@ def main(argv=None) -> list[dict]:
                     "variant",
                     "crr_median_rot_deg",
                     "crr_median_trans_rel",
-                    "npr_median_rot_deg",
-                    "npr_median_trans_rel",
+                    "crr_recall_5pct_5deg",
+                    "wall_s",
                 ],
             )
         )
