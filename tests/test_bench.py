@@ -7,7 +7,9 @@ from bench import run
 
 def test_bench_harness_smoke(tmp_path, monkeypatch):
     monkeypatch.setenv("NACR_PRESET", "tiny")
-    rows = run.main(["--scenes", "demo", "--preset", "tiny", "--out", str(tmp_path)])
+    rows = run.main(
+        ["--scenes", "demo", "--preset", "tiny", "--ablations", "--scaling", "--out", str(tmp_path)]
+    )
     solver = [r for r in rows if r["bench"] == "solver"][0]
     assert solver["rays"] == 972 and solver["median_ms"] > 0
     scene = [r for r in rows if r["bench"] == "scene"][0]
@@ -30,3 +32,18 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
             v = scene[f"{method}_{k}"]
             assert v is None or math.isfinite(v), (method, k, v)
     assert scene["map_peak_mb"] >= scene["FitNerf_peak_mb"] > 50
+    ablations = [r for r in rows if r["bench"] == "ablation"]
+    assert [r["variant"] for r in ablations] == list(run.ABLATIONS)
+    for r in ablations:
+        assert r["crr_seconds_per_query"] > 0 and r["wall_s"] >= 0
+        for k in run.METRIC_KEYS:
+            v = r[f"crr_{k}"]
+            assert v is None or math.isfinite(v), (r["variant"], k, v)
+    scaling = [r for r in rows if r["bench"] == "scaling"]
+    assert [r["factor"] for r in scaling] == [1, 2, 4]
+    assert [r["mapping_frames"] for r in scaling] == [
+        scaling[0]["mapping_frames"] * f for f in (1, 2, 4)
+    ]
+    for r in scaling:
+        assert r["map_s"] > 0 and r["map_peak_mb"] > 50
+        assert math.isfinite(r["time_ratio"]) and math.isfinite(r["memory_ratio"])
