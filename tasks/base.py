@@ -26,6 +26,7 @@ from importlib import metadata
 from pathlib import Path
 
 import luigi
+import torch
 
 from data_contracts import ContractError, read_manifest, validate_manifest
 
@@ -46,15 +47,21 @@ class nacr(luigi.Config):  # noqa: N801 - the section name in luigi.cfg is [nacr
         default="artifacts", description="where artifacts go (NACR_ARTIFACT_ROOT)"
     )
     preset = luigi.Parameter(default="cpu", description="preset name (NACR_PRESET)")
+    threads = luigi.IntParameter(
+        default=0,
+        description="torch CPU threads per task, 0: torch's default (every core) (NACR_THREADS)",
+    )
 
 
 def settings() -> dict[str, str]:
-    """[nacr] from luigi.cfg, overridden by NACR_DATA_ROOT / NACR_ARTIFACT_ROOT / NACR_PRESET."""
+    """[nacr] from luigi.cfg, overridden by NACR_DATA_ROOT / NACR_ARTIFACT_ROOT / NACR_PRESET /
+    NACR_THREADS."""
     cfg = nacr()
     return {
         "data_root": os.environ.get("NACR_DATA_ROOT", cfg.data_root),
         "artifact_root": os.environ.get("NACR_ARTIFACT_ROOT", cfg.artifact_root),
         "preset": os.environ.get("NACR_PRESET", cfg.preset),
+        "threads": os.environ.get("NACR_THREADS", str(cfg.threads)),
     }
 
 
@@ -182,6 +189,9 @@ class ArtifactTask(luigi.Task):
         raise NotImplementedError
 
     def run(self):
+        threads = int(settings()["threads"])
+        if threads > 0:  # several workers on one machine: each takes its share of the cores
+            torch.set_num_threads(threads)
         try:
             self.stage_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:

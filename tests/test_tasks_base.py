@@ -143,3 +143,22 @@ def test_truncated_table_is_detected_and_rebuilt(roots):
     luigi.task_register.Register.clear_instance_cache()
     assert run(Table(scene="s"))
     assert dc.read_table(path, dc.TRAIN_LOG).column("value").to_pylist() == [0.25]
+
+
+def test_threads_setting_caps_torch_threads(roots, monkeypatch):
+    import torch
+
+    seen = []
+
+    class Threads(ArtifactTask):
+        def build(self, out_dir):
+            seen.append(torch.get_num_threads())
+            return {}
+
+    before = torch.get_num_threads()
+    monkeypatch.setenv("NACR_THREADS", "1")
+    try:
+        assert run(Threads(scene="t"))
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1]
