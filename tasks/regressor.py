@@ -143,6 +143,14 @@ class TrainStage1(_RegressorStage):
     """L_RC + adversarial feature alignment on a 2:1 real:rendered mix."""
 
     CODE_VERSION = 1
+
+    def significant_params(self) -> dict:
+        # mu reaches Stage 1 only through its resolved config (with single_stage), which the
+        # version holds: the raw parameter must not re-key an otherwise identical Stage 1
+        out = super().significant_params()
+        out.pop("mu")
+        return out
+
     STAGE = "stage1"
 
     def requires(self):

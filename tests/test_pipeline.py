@@ -60,3 +60,13 @@ def test_ablation_switch_rekeys_training_only(roots):
     assert base.version() != ablated.version()
     assert "FilterViews" not in ablated.upstream()
     assert base.upstream()["IngestScene"].version() == ablated.upstream()["IngestScene"].version()
+
+
+def test_mu_rekeys_stage_two_but_not_stage_one(roots):
+    s1, s1_mu0 = pipeline.TrainStage1(scene="demo"), pipeline.TrainStage1(scene="demo", mu=0.0)
+    assert s1.version() == s1_mu0.version()  # Stage 1 trains without L_R either way
+    single = pipeline.TrainStage1(scene="demo", mu=0.0, single_stage=True)
+    assert single.version() != pipeline.TrainStage1(scene="demo", single_stage=True).version()
+    s2, s2_mu0 = pipeline.TrainStage2(scene="demo"), pipeline.TrainStage2(scene="demo", mu=0.0)
+    assert s2.version() != s2_mu0.version()
+    assert s2.upstream()["TrainStage1"].version() == s2_mu0.upstream()["TrainStage1"].version()
