@@ -103,10 +103,8 @@ def run_ablation(scene: str, preset: str, out: Path, params: dict) -> dict:
     """CRR accuracy of one ablation variant: the components in the paper's table are the
     regressor's, so the variant runs to LocalizeQueries (NPR is left out, it would refine
     every variant's poses with the same NeRF)."""
-    from nacr_core import geometry as geo
-    from nacr_core import metrics
     from tasks.common import frames
-    from tasks.localize import LocalizeQueries, read_poses
+    from tasks.localize import LocalizeQueries, evaluate_poses, read_poses
 
     with roots(data_root_for(scene, out), out / "artifacts", preset):
         task = LocalizeQueries(scene=scene, **params)
@@ -115,17 +113,7 @@ def run_ablation(scene: str, preset: str, out: Path, params: dict) -> dict:
             raise RuntimeError(f"ablation {params} failed for {scene}")
         fs = frames(task.upstream_dir("IngestScene"))
         poses = read_poses(task.artifact_dir / "poses.parquet")
-    train, test = fs.select("train"), fs.select("test")
-    fids = [fs.frame_ids[i] for i in test]
-    e = metrics.pose_errors(
-        fids,
-        [poses[f][1] for f in fids],
-        [poses[f][2] for f in fids],
-        fs.R_N33[test],
-        fs.centres_N3[test],
-    )
-    secs = float(np.mean([poses[f][3]["seconds"] for f in fids]))
-    s = metrics.summarise(e, geo.scene_scale(fs.centres_N3[train]), False, secs)
+    _, s = evaluate_poses(fs, poses, metric=False)
     return {
         "bench": "ablation",
         "scene": scene,

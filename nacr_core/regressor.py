@@ -134,8 +134,7 @@ class Da3Backbone(nn.Module):
                 f"da3 checkpoint has patch {self.vit.config.patch}, but the "
                 f"regressor is configured with patch {config.patch}"
             )
-        self.config_trainable = config.trainable_blocks
-        n_frozen = self.frozen_blocks
+        self.frozen_blocks = n_frozen = self.vit.config.depth - config.trainable_blocks
         for name, p in self.vit.named_parameters():
             trainable = name.startswith("norm.") or any(
                 name.startswith(f"blocks.{i}.") for i in range(n_frozen, self.vit.config.depth)
@@ -144,10 +143,6 @@ class Da3Backbone(nn.Module):
         D = 2 * self.vit.config.dim
         self.proj = nn.Linear(D, config.width)
         self.global_proj = nn.Linear(D, config.width)
-
-    @property
-    def frozen_blocks(self) -> int:
-        return self.vit.config.depth - self.config_trainable
 
     @torch.no_grad()
     def frozen_state(self, img_B3HW, ref_R3HW):

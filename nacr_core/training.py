@@ -215,12 +215,12 @@ def train(
     rows, t0 = [], time.time()
     acc: dict[str, list[float]] = {}
     for step in range(1, config.steps + 1):
-        imgs, Ks, Rs, cs, labels, cached = [], [], [], [], [], []
+        imgs, Ks, Rs, cs, labels, states = [], [], [], [], [], []
         for s, n, label in sets:
             for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
                 imgs.append(tens[id(s)][i])
                 if cache is not None:
-                    cached.append(cache[id(s)][i])
+                    states.append(cache[id(s)][i])
                 Ks.append(s.K[i])
                 Rs.append(s.R[i])
                 cs.append(s.centres[i])
@@ -231,9 +231,8 @@ def train(
         K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
-        if cache is not None:
-            cached = tuple(torch.cat(parts) for parts in zip(*cached))
-        x, early, uv = model.features(batch, cached or None)
+        cached = tuple(torch.cat(p) for p in zip(*states)) if cache is not None else None
+        x, early, uv = model.features(batch, cached)
         B, N, C = x.shape
         d_gt, m_gt = gt_rays(model, K, R, c, uv)
         pick = torch.as_tensor(

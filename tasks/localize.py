@@ -45,6 +45,22 @@ def read_poses(path: Path) -> dict[str, tuple]:
     return out
 
 
+def evaluate_poses(fs, poses: dict, metric: bool):
+    """One method's poses (from `read_poses`) against the test split's ground truth: the
+    per-query errors and their metrics summary (scale: the mapping cameras')."""
+    train, test = fs.select("train"), fs.select("test")
+    fids = [fs.frame_ids[i] for i in test]
+    e = metrics.pose_errors(
+        fids,
+        [poses[f][1] for f in fids],
+        [poses[f][2] for f in fids],
+        fs.R_N33[test],
+        fs.centres_N3[test],
+    )
+    secs = float(np.mean([poses[f][3]["seconds"] for f in fids])) if fids else 0.0
+    return e, metrics.summarise(e, geo.scene_scale(fs.centres_N3[train]), metric, secs)
+
+
 class LocalizeQueries(_RegressorStage):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
@@ -209,16 +225,8 @@ class EvaluateScene(_RegressorStage):
         cols = {k: [] for k in dc.ERRORS.columns}
         for method, stage in (("crr", "LocalizeQueries"), ("npr", "RefinePoses")):
             poses = read_poses(self.upstream_dir(stage) / "poses.parquet")
-            e = metrics.pose_errors(
-                fids,
-                [poses[f][1] for f in fids],
-                [poses[f][2] for f in fids],
-                fs.R_N33[test],
-                fs.centres_N3[test],
-            )
-            secs = np.mean([poses[f][3]["seconds"] for f in fids]) if fids else 0.0
+            e, summary[method] = evaluate_poses(fs, poses, metric)
             errs[method] = e
-            summary[method] = metrics.summarise(e, scale, metric, secs)
             tracks[method] = np.array(
                 [poses[f][2] if poses[f][2] is not None else [np.nan] * 3 for f in fids]
             ).reshape(-1, 3)
