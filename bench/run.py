@@ -16,6 +16,7 @@ import os
 import sys
 import time
 from contextlib import contextmanager
+from dataclasses import asdict
 from pathlib import Path
 
 import luigi
@@ -171,10 +172,13 @@ def run_scaling(preset: str, out: Path) -> list[dict]:
     base = presets.resolve(preset, "demo", demo.DemoConfig)
     rows = []
     for factor in (1, 2, 4):
-        root = out / f"scaling-x{factor}"
         cfg = demo.DemoConfig(
             **{**base.__dict__, "frames_per_sequence": base.frames_per_sequence * factor}
         )
+        root = out / f"scaling-x{factor}"
+        scene_row = out / "data" / "demo" / "demo.json"
+        if scene_row.is_file() and json.loads(scene_row.read_text()) == asdict(cfg):
+            root = out  # the demo scene row's own map: reused, not rebuilt
         demo.generate(root / "data" / "demo", cfg)
         with roots(root / "data", root / "artifacts", preset):
             if not luigi.build(
