@@ -1,5 +1,6 @@
 """A classical peer for the benchmarks: SIFT + a map triangulated from the known mapping poses +
-PnP (pycolmap LO-RANSAC with refinement) per query."""
+PnP (pycolmap LO-RANSAC with refinement) per query. FitNerf uses the triangulated points to
+find where the scene's content is (its normalisation)."""
 
 from __future__ import annotations
 

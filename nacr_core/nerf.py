@@ -58,7 +58,11 @@ class NerfConfig:
     far: float = 200.0
     """Far plane in normalised scene units (contraction makes far space finite)."""
     camera_radius: float = 0.5
-    """Normalisation: camera centres are scaled to lie within this radius of the origin."""
+    """Normalisation of scene-centric captures: camera centres are scaled to lie within this
+    radius of their centroid."""
+    object_camera_radius: float = 1.5
+    """Normalisation of object-centric captures (see `normalisation`): the cameras' radius
+    about the content's centre (0 turns the object-centric case off)."""
     steps: int = 2000
     """Optimisation steps."""
     rays_per_batch: int = 1024
@@ -480,10 +484,26 @@ def pixel_rays(K_33, R_wfc_33, centre_3, width, height):
     return np.broadcast_to(np.asarray(centre_3, float), d.shape).copy(), d
 
 
-def normalisation(centres_N3: np.ndarray, camera_radius: float) -> tuple[np.ndarray, float]:
+def normalisation(
+    centres_N3: np.ndarray, config: NerfConfig, content_N3: np.ndarray | None = None
+) -> tuple[np.ndarray, float, str]:
+    """World -> normalised space, x_n = (x - centre) * scale: (centre, scale, kind).
+
+    `content_N3` are scene points (triangulated from the mapping images). The capture is
+    object-centric when, with the cameras at `object_camera_radius` about the content's median,
+    90% of the content lies within radius 0.5 (a small object inside a ring of cameras, as in
+    temple_ring): the content's median goes to the origin and the cameras to that radius, so
+    the object spans the grid's fine cells instead of a few. Otherwise (rooms, the fox) the
+    camera centroid goes to the origin with the cameras within `camera_radius`."""
+    if config.object_camera_radius > 0 and content_N3 is not None and len(content_N3) >= 100:
+        m = np.median(content_N3, axis=0)
+        r90 = np.percentile(np.linalg.norm(content_N3 - m, axis=1), 90)
+        cams = np.linalg.norm(centres_N3 - m, axis=1).max()
+        if r90 * config.object_camera_radius <= 0.5 * cams:
+            return m, config.object_camera_radius / cams, "object"
     centre = centres_N3.mean(0)
     radius = np.linalg.norm(centres_N3 - centre, axis=1).max()
-    return centre, camera_radius / max(radius, 1e-6)
+    return centre, config.camera_radius / max(radius, 1e-6), "scene"
 
 
 # ----------------------------------------------------------------------------- fitting
@@ -522,12 +542,14 @@ def fit(
     seed: int = 0,
     held_out: TrainingViews | None = None,
     progress=None,
+    content_N3: np.ndarray | None = None,
 ) -> tuple[SceneNerf, list[dict]]:
-    """Fit a SceneNerf to the training views. Returns the model and log rows
-    (step, seconds, metric, value)."""
+    """Fit a SceneNerf to the training views (`content_N3`: scene points for the
+    normalisation). Returns the model and log rows (step, seconds, metric, value)."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
     torch.manual_seed(seed)
-    centre, scale = normalisation(np.array(train.centres), config.camera_radius)
+    centre, scale, kind = normalisation(np.array(train.centres), config, content_N3)
+    (progress or log.info)(f"nerf: {kind}-centric normalisation, scale {scale:.4g}")
     model = SceneNerf(config, len(train.images), centre, scale).to(device)
     o, d, rgb, ids = (torch.as_tensor(a) for a in train.rays())
     o, d, rgb = o.float(), d.float(), rgb.float()

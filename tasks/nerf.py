@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 import data_contracts as dc
-from nacr_core import datasets, nerf, novel_views, presets, quality
+from nacr_core import classical, datasets, nerf, novel_views, presets, quality
 
 from .base import ArtifactTask
 from .common import frames, last, seed_of, write_log
@@ -29,7 +29,7 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 1
+    CODE_VERSION = 2
     resources = {"gpu": 1}
 
     def requires(self):
@@ -41,12 +41,20 @@ class FitNerf(ArtifactTask):
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
         train, test = fs.select("train"), fs.select("test")
+        views = training_views(fs, train)
+        # scene content for the normalisation: SIFT points triangulated from the known poses
+        content = classical.build_map(
+            views.images, fs.K_N33[train], fs.R_N33[train], fs.centres_N3[train],
+            classical.ClassicalConfig(),
+        ).points_N3  # fmt: skip
+        _, _, kind = nerf.normalisation(fs.centres_N3[train], self.config(), content)
         model, rows = nerf.fit(
-            training_views(fs, train),
+            views,
             self.config(),
             self.torch_device,
             seed=seed_of(self.version()),
             held_out=training_views(fs, test) if test else None,
+            content_N3=content,
         )
         model.save(out_dir / "nerf.pt")
         write_log(rows, out_dir / "train_log.parquet")
@@ -60,6 +68,8 @@ class FitNerf(ArtifactTask):
             "heldout_psnr": float(np.mean(psnrs)) if psnrs else None,
             "train_psnr": last(rows, "train_psnr"),
             "steps": self.config().steps,
+            "normalisation": kind,
+            "content_points": len(content),
         }
 
 

@@ -93,3 +93,29 @@ def test_save_load_renders_identically(tmp_path):
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
     assert float(back.scale) == pytest.approx(0.5)
+
+
+def test_normalisation_object_and_scene_centric():
+    """A ring of cameras of radius 1 around content: a compact object (radius 0.1, off the
+    ring's axis) is object-centric (its median to the origin, cameras to radius 1.5); content
+    enclosing the cameras, or none, keeps the camera-centroid rule (cameras to radius 0.5)."""
+    rng = np.random.default_rng(0)
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    cams = np.stack([np.cos(a), np.sin(a), np.full_like(a, 0.3)], 1) + [5.0, 0, 0]
+    ball = rng.normal(size=(2000, 3))
+    ball /= np.linalg.norm(ball, axis=1, keepdims=True)
+    ball *= rng.uniform(0, 1, (2000, 1)) ** (1 / 3)
+    cfg = nerf.NerfConfig()
+    obj_centre = np.array([5.05, 0.0, 0.0])
+    centre, scale, kind = nerf.normalisation(cams, cfg, obj_centre + 0.1 * ball)
+    assert kind == "object"
+    np.testing.assert_allclose(centre, obj_centre, atol=0.01)
+    cam_r = np.linalg.norm(cams - centre, axis=1).max()
+    assert scale == pytest.approx(1.5 / cam_r)
+    for content in (np.array([5.0, 0, 0]) + 3.0 * ball, None, obj_centre + 0.1 * ball[:50]):
+        centre, scale, kind = nerf.normalisation(cams, cfg, content)
+        assert kind == "scene"
+        np.testing.assert_allclose(centre, [5.0, 0, 0.3], atol=1e-9)
+        assert scale == pytest.approx(0.5)  # the cameras are 1 from their centroid
+    off = dataclasses.replace(cfg, object_camera_radius=0.0)
+    assert nerf.normalisation(cams, off, obj_centre + 0.1 * ball)[2] == "scene"
