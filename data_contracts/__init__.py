@@ -71,6 +71,20 @@ FRAMES = Contract(
     enums={"split": SPLITS},
 )
 
+# New query images (IngestQueries): a camera, no pose.
+QUERIES = Contract(
+    "queries",
+    pa.schema(
+        [
+            pa.field("frame_id", pa.string(), nullable=False),
+            pa.field("image_path", pa.string(), nullable=False),
+            pa.field("width", pa.int32(), nullable=False),
+            pa.field("height", pa.int32(), nullable=False),
+            *_f64("fx", "fy", "cx", "cy"),
+        ]
+    ),
+)
+
 RAYS = Contract(
     "rays",
     pa.schema(
@@ -154,7 +168,9 @@ TRAIN_LOG = Contract(
     ),
 )
 
-CONTRACTS = {c.name: c for c in (FRAMES, RAYS, POSES, QUALITY, REFERENCES, ERRORS, TRAIN_LOG)}
+CONTRACTS = {
+    c.name: c for c in (FRAMES, QUERIES, RAYS, POSES, QUALITY, REFERENCES, ERRORS, TRAIN_LOG)
+}
 
 
 # ----------------------------------------------------------------------------- validation

@@ -392,6 +392,16 @@ def load_image(frame: Frame) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def working_image(f: Frame, long_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's undistorted RGB at the working resolution and its intrinsics there."""
+    rgb = load_image(f)
+    w, h = working_size(f.width, f.height, long_side)
+    K = f.K_33.astype(np.float64).copy()
+    K[0] *= w / f.width  # pixel centres at +0.5: scaling maps edge to edge, so cx' = cx * s
+    K[1] *= h / f.height
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA), K
+
+
 def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
     """Write resized, undistorted images and the frames table columns (returned)."""
     img_dir = out_dir / "images"
@@ -421,23 +431,9 @@ def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
     }
     train_index = 0
     for i, f in enumerate(scene.frames):
-        rgb = load_image(f)
-        w, h = working_size(f.width, f.height, config.long_side)
-        sx, sy = w / f.width, h / f.height
-        small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        name = f"{i:05d}.png"
-        cv2.imwrite(str(img_dir / name), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
+        _write_image(f, i, img_dir, config, cols)
         q = geo.quat_from_rotation(f.R_world_from_cam_33)
-        cols["frame_id"].append(f.frame_id)
         cols["split"].append(f.split)
-        cols["image_path"].append(f"images/{name}")
-        cols["width"].append(w)
-        cols["height"].append(h)
-        # Pixel centres at +0.5: scaling maps edge to edge, so cx' = cx * s.
-        cols["fx"].append(f.K_33[0, 0] * sx)
-        cols["fy"].append(f.K_33[1, 1] * sy)
-        cols["cx"].append(f.K_33[0, 2] * sx)
-        cols["cy"].append(f.K_33[1, 2] * sy)
         for k, v in zip(("qw", "qx", "qy", "qz"), q):
             cols[k].append(float(v))
         for k, v in zip(("tx", "ty", "tz"), f.centre_3):
@@ -447,6 +443,87 @@ def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
         train_index += f.split == "train"
         if (i + 1) % 20 == 0 or i + 1 == len(scene.frames):
             log.info("ingest %s: %d/%d images", scene.name, i + 1, len(scene.frames))
+    return cols
+
+
+def _write_image(f: Frame, i: int, img_dir: Path, config: IngestConfig, cols: dict) -> None:
+    """Frame i's working image as images/<i>.png and its id, path, size and intrinsics."""
+    small, K = working_image(f, config.long_side)
+    name = f"{i:05d}.png"
+    cv2.imwrite(str(img_dir / name), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
+    for k, v in (
+        ("frame_id", f.frame_id),
+        ("image_path", f"images/{name}"),
+        ("width", small.shape[1]),
+        ("height", small.shape[0]),
+        ("fx", K[0, 0]),
+        ("fy", K[1, 1]),
+        ("cx", K[0, 2]),
+        ("cy", K[1, 2]),
+    ):
+        cols[k].append(v)
+
+
+# ----------------------------------------------------------------------------- query folders
+QUERY_INTRINSICS = "intrinsics.txt"
+
+
+def read_query_folder(d: Path) -> list[Frame]:
+    """New query images: every image in folder `d`, with its camera from d/intrinsics.txt.
+
+    One line per image, `name fx fy cx cy [k1 k2 p1 p2]` in that image's pixels (OpenCV
+    distortion optional), or `*` in place of the name for every image not named; `#` starts a
+    comment. Their poses are unknown (NaN): they are what localization is for."""
+    d = Path(d)
+    if not d.is_dir():
+        raise SceneError(f"{d}: query folder does not exist")
+    spec = d / QUERY_INTRINSICS
+    if not spec.is_file():
+        raise SceneError(f"{spec}: missing; it gives each query image's intrinsics")
+    cams: dict[str, np.ndarray] = {}
+    for n, line in enumerate(spec.read_text().splitlines(), 1):
+        parts = line.split("#", 1)[0].split()
+        if not parts:
+            continue
+        try:
+            vals = np.array([float(v) for v in parts[1:]])
+        except ValueError:
+            vals = np.zeros(0)
+        if len(vals) not in (4, 8) or not np.all(np.isfinite(vals)) or min(vals[:2]) <= 0:
+            raise SceneError(
+                f"{spec} line {n}: expected 'name fx fy cx cy [k1 k2 p1 p2]' with finite "
+                f"values and positive focal lengths, got {line.strip()!r}"
+            )
+        if parts[0] in cams:
+            raise SceneError(f"{spec} line {n}: {parts[0]} is given twice")
+        cams[parts[0]] = vals
+    images = sorted(p for p in d.iterdir() if p.suffix in IMAGE_EXTS)
+    if not images:
+        raise SceneError(f"{d}: no query images ({', '.join(IMAGE_EXTS[:3])})")
+    unknown = sorted(set(cams) - {p.name for p in images} - {"*"})
+    if unknown:
+        raise SceneError(f"{spec}: intrinsics for images that are not in {d}: {unknown}")
+    frames = []
+    for p in images:
+        vals = cams.get(p.name, cams.get("*"))
+        if vals is None:
+            raise SceneError(f"{p}: no intrinsics for this image in {spec} (and no '*' line)")
+        w, h = _image_size(p)
+        K = geo.intrinsics_matrix(*vals[:4])
+        dist = vals[4:] if len(vals) == 8 and np.any(vals[4:]) else None
+        nan = np.full(3, np.nan)
+        frames.append(Frame(p.stem, "query", p, K, np.full((3, 3), np.nan), nan, w, h, dist))
+    return frames
+
+
+def ingest_queries(frames: list[Frame], out_dir: Path, config: IngestConfig) -> dict:
+    """Write the query images at the working resolution and the queries table columns."""
+    img_dir = out_dir / "images"
+    img_dir.mkdir(parents=True)
+    cols: dict[str, list] = {k: [] for k in ("frame_id", "image_path", "width", "height")}
+    cols.update({k: [] for k in ("fx", "fy", "cx", "cy")})
+    for i, f in enumerate(frames):
+        _write_image(f, i, img_dir, config, cols)
     return cols
 
 
@@ -479,23 +556,31 @@ class FrameSet:
 
 
 def frame_set(table, root: Path) -> FrameSet:
-    """FrameSet from a validated frames table whose image paths are relative to `root`."""
+    """FrameSet from a validated frames table whose image paths are relative to `root`; a
+    queries table (no poses) gives NaN poses and the split "query"."""
     col = lambda n: table.column(n).to_numpy(zero_copy_only=False)  # noqa: E731
-    q = np.stack([col(k) for k in ("qw", "qx", "qy", "qz")], 1)
+    n = table.num_rows
     fx, fy, cx, cy = (col(k) for k in ("fx", "fy", "cx", "cy"))
-    K = np.zeros((len(q), 3, 3))
+    K = np.zeros((n, 3, 3))
     K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = fx, fy, cx, cy, 1
-    app = np.array([-1 if a is None else a for a in table.column("appearance_id").to_pylist()])
+    if "qw" in table.column_names:
+        R = geo.rotation_from_quat(np.stack([col(k) for k in ("qw", "qx", "qy", "qz")], 1))
+        c = np.stack([col(k) for k in ("tx", "ty", "tz")], 1)
+        splits = col("split")
+        app = [-1 if a is None else a for a in table.column("appearance_id").to_pylist()]
+    else:
+        R, c = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
+        splits, app = np.array(["query"] * n, dtype=object), [-1] * n
     return FrameSet(
         Path(root),
         table.column("frame_id").to_pylist(),
-        col("split"),
+        splits,
         [Path(root) / p for p in table.column("image_path").to_pylist()],
         K,
-        geo.rotation_from_quat(q),
-        np.stack([col(k) for k in ("tx", "ty", "tz")], 1),
+        R,
+        c,
         np.stack([col("width"), col("height")], 1),
-        app,
+        np.array(app),
     )
 
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import luigi
 
 from tasks.base import settings
-from tasks.ingest import IngestScene
-from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses
+from tasks.ingest import IngestQueries, IngestScene
+from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses, _Queries
 from tasks.nerf import FilterViews, FitNerf, RenderViews
 from tasks.regressor import SelectReferenceViews, TrainStage1, TrainStage2, _RegressorStage
 
@@ -37,6 +37,7 @@ STAGES = [
 __all__ = [
     "STAGES",
     "IngestScene",
+    "IngestQueries",
     "FitNerf",
     "RenderViews",
     "FilterViews",
@@ -74,8 +75,8 @@ class MapScene(_SceneWrapper):
     TARGET = TrainStage2
 
 
-class LocalizeScene(_SceneWrapper):
-    """Map + refined poses of the scene's queries."""
+class LocalizeScene(_Queries, _SceneWrapper):
+    """Map + refined poses of the scene's queries (`--queries DIR`: of new images)."""
 
     TARGET = RefinePoses
 

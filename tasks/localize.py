@@ -5,16 +5,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import luigi
 import numpy as np
 
 import data_contracts as dc
 from data_contracts import read_manifest
+from nacr_core import datasets, localize, metrics, nerf, presets, refine, regressor
 from nacr_core import geometry as geo
-from nacr_core import localize, metrics, nerf, presets, refine, regressor
 
 from .base import log
 from .common import frames, seed_of
-from .ingest import IngestScene
+from .ingest import IngestQueries, IngestScene
 from .nerf import FitNerf
 from .regressor import TrainStage2, _RegressorStage
 
@@ -61,7 +62,37 @@ def evaluate_poses(fs, poses: dict, metric: bool):
     return e, metrics.summarise(e, geo.scene_scale(fs.centres_N3[train]), metric, secs)
 
 
-class LocalizeQueries(_RegressorStage):
+class _Queries:
+    """The `queries` switch of the localization stages: a folder of new query images in
+    place of the scene's test split. The folder's path is in the Luigi task id but not in
+    the version: its content keys the version through IngestQueries."""
+
+    queries = luigi.Parameter(
+        default="", description="folder of new query images + intrinsics.txt; empty: test split"
+    )
+
+    def significant_params(self) -> dict:
+        out = super().significant_params()
+        out.pop("queries")
+        return out
+
+    def query_requires(self) -> dict:
+        if not self.queries:
+            return {}
+        task = IngestQueries(scene=self.scene, preset=self.preset, queries=self.queries)
+        return {"IngestQueries": task}
+
+    def query_frames(self) -> tuple[datasets.FrameSet, list[int]]:
+        """The frames to localize and their indices: the folder's images, or the test split."""
+        if self.queries:
+            d = self.upstream_dir("IngestQueries")
+            fs = datasets.frame_set(dc.read_table(d / "queries.parquet", dc.QUERIES), d)
+            return fs, list(range(len(fs)))
+        fs = frames(self.upstream_dir("IngestScene"))
+        return fs, fs.select("test")
+
+
+class LocalizeQueries(_Queries, _RegressorStage):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
     CODE_VERSION = 1
@@ -72,21 +103,23 @@ class LocalizeQueries(_RegressorStage):
         return {
             "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
             "TrainStage2": self.clone(TrainStage2),
+            **self.query_requires(),
         }
 
     def config(self):
         return presets.resolve(self.preset_name, "localize", localize.LocalizeConfig)
 
     def build(self, out_dir: Path) -> dict:
-        fs = frames(self.upstream_dir("IngestScene"))
+        scene = frames(self.upstream_dir("IngestScene"))
+        fs, queries = self.query_frames()
         model = regressor.RayRegressor.load(
             self.upstream_dir("TrainStage2") / "regressor.pt", self.torch_device
         )
-        scale = geo.scene_scale(fs.centres_N3[fs.select("train")])
+        scale = geo.scene_scale(scene.centres_N3[scene.select("train")])
         rng = np.random.default_rng(seed_of(self.version()))
         rays = {k: [] for k in dc.RAYS.columns}
         rows = []
-        for i in fs.select("test"):
+        for i in queries:
             loc = localize.localize(
                 model, fs.image(i), fs.K_N33[i], scale, self.config(), rng, self.torch_device
             )
@@ -125,7 +158,7 @@ class LocalizeQueries(_RegressorStage):
         }
 
 
-class RefinePoses(_RegressorStage):
+class RefinePoses(_Queries, _RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
     CODE_VERSION = 3  # 2: NCC validation of refined poses; 3: median depth, anchor frames
@@ -137,6 +170,7 @@ class RefinePoses(_RegressorStage):
             "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
             "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
             "LocalizeQueries": self.clone(LocalizeQueries),
+            **self.query_requires(),
         }
 
     def config(self):
@@ -144,6 +178,7 @@ class RefinePoses(_RegressorStage):
 
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
+        qs, queries = self.query_frames()
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
         cfg, train = self.config(), fs.select("train")
@@ -157,8 +192,8 @@ class RefinePoses(_RegressorStage):
             log.debug,
         )
         rows = []
-        for i in fs.select("test"):
-            fid = fs.frame_ids[i]
+        for i in queries:
+            fid = qs.frame_ids[i]
             status, R, c, row = crr[fid]
             if R is None:
                 rows.append(
@@ -174,7 +209,7 @@ class RefinePoses(_RegressorStage):
                 )
                 continue
             anchors = bank.near(R, c)
-            ref = refine.refine(model, fs.image(i), fs.K_N33[i], R, c, cfg, anchors=anchors)
+            ref = refine.refine(model, qs.image(i), qs.K_N33[i], R, c, cfg, anchors=anchors)
             rows.append(
                 dict(
                     frame_id=fid,

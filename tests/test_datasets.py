@@ -302,3 +302,51 @@ def test_demo_is_deterministic_and_pixels_show_the_hit_surface(tmp_path):
             assert np.abs(img[v, u] / 255.0 - colour).max() <= 1 / 255 + 1e-9
     # the room is textured: neighbouring surfaces differ, images are not flat
     assert img.std() > 10
+
+
+def _query_folder(d: Path, lines: str, names=("a.png", "b.png"), size=(80, 60)) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for n in names:
+        cv2.imwrite(str(d / n), rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+    (d / datasets.QUERY_INTRINSICS).write_text(lines)
+    return d
+
+
+def test_query_folder_reads_cameras_and_ingests_at_the_working_size(tmp_path):
+    d = _query_folder(tmp_path / "q", "# name fx fy cx cy\na.png 70 71 40 30\n* 50 50 41 29\n")
+    qs = datasets.read_query_folder(d)
+    assert [f.frame_id for f in qs] == ["a", "b"] and {f.split for f in qs} == {"query"}
+    np.testing.assert_array_equal(qs[0].K_33, geo.intrinsics_matrix(70, 71, 40, 30))
+    np.testing.assert_array_equal(qs[1].K_33, geo.intrinsics_matrix(50, 50, 41, 29))
+    assert np.isnan(qs[0].centre_3).all()  # poses are unknown
+    out = tmp_path / "art"
+    cols = datasets.ingest_queries(qs, out, datasets.IngestConfig(long_side=40))
+    dc.write_table(cols, dc.QUERIES, out / "queries.parquet")
+    fs = datasets.frame_set(dc.read_table(out / "queries.parquet", dc.QUERIES), out)
+    assert fs.image(0).shape == (30, 40, 3) and list(fs.splits) == ["query", "query"]
+    # half the size: every intrinsic halves (pixel centres at +0.5)
+    np.testing.assert_allclose(fs.K_N33[0], geo.intrinsics_matrix(35, 35.5, 20, 15))
+
+
+@pytest.mark.parametrize(
+    "lines,names,message",
+    [
+        (None, ("a.png",), "intrinsics.txt: missing"),
+        ("a.png 70 71 40\n", ("a.png",), "line 1: expected 'name fx fy cx cy"),
+        ("a.png 70 nan 40 30\n", ("a.png",), "line 1: expected"),
+        ("a.png 0 70 40 30\n", ("a.png",), "positive focal"),
+        ("a.png 70 70 40 30\n", ("a.png", "b.png"), r"b.png: no intrinsics"),
+        ("a.png 70 70 40 30\nc.png 70 70 40 30\n", ("a.png",), r"not in .*\['c.png'\]"),
+        ("a.png 70 70 40 30\na.png 1 1 1 1\n", ("a.png",), "line 2: a.png is given twice"),
+        ("* 70 70 40 30\n", (), "no query images"),
+    ],
+)
+def test_bad_query_folder_names_the_file_and_the_problem(tmp_path, lines, names, message):
+    d = _query_folder(tmp_path / "q", lines or "", names)
+    if lines is None:
+        (d / datasets.QUERY_INTRINSICS).unlink()
+    with pytest.raises(datasets.SceneError, match=message):
+        datasets.read_query_folder(d)
+    with pytest.raises(datasets.SceneError, match="does not exist"):
+        datasets.read_query_folder(tmp_path / "nowhere")

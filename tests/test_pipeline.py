@@ -1,11 +1,16 @@
 """The whole DAG on the demo scene at the seconds-scale `tiny` preset."""
 
 import json
+import os
+import shutil
+from pathlib import Path
 
 import luigi
+import numpy as np
 
 import data_contracts as dc
 import pipeline
+from tasks.localize import read_poses
 
 STAGES = pipeline.STAGES
 
@@ -52,6 +57,54 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
     )
     after = {p: p.stat().st_mtime_ns for p in art.rglob("manifest.json")}
     assert before == after  # nothing re-ran
+    check_new_query_folder(roots)
+
+
+def check_new_query_folder(roots):
+    """The demo's test images as a folder of new queries (intrinsics.txt from their
+    calibration): the same ingested cameras, the same rays patch for patch and the same CRR
+    outcomes as through the test split, and NPR reports every image."""
+    data, art = roots
+    folder = data / "new_queries"
+    folder.mkdir()
+    lines = []
+    for img in sorted((data / "demo/test/rgb").glob("*.png")):
+        shutil.copy(img, folder / img.name)
+        calib = img.name.replace(".color.png", ".calibration.txt")
+        K = np.loadtxt(data / "demo/test/calibration" / calib).tolist()
+        lines.append(f"{img.name} {K[0][0]!r} {K[1][1]!r} {K[0][2]!r} {K[1][2]!r}")
+    (folder / "intrinsics.txt").write_text("\n".join(lines) + "\n")
+    luigi.task_register.Register.clear_instance_cache()
+    assert luigi.build(
+        [pipeline.LocalizeScene(scene="demo", queries=str(folder))],
+        local_scheduler=True,
+        log_level="WARNING",
+    )
+    split = pipeline.LocalizeQueries(scene="demo")
+    new = pipeline.LocalizeQueries(scene="demo", queries=str(folder))
+    assert new.version() != split.version()
+    got = read_poses(new.artifact_dir / "poses.parquet")
+    assert sorted(got) == sorted(Path(n).stem for n in os.listdir(folder) if n.endswith(".png"))
+    # the same pixels and cameras through the same model: the same rays, patch for patch
+    key = [("frame_id", "ascending"), ("patch_v", "ascending"), ("patch_u", "ascending")]
+    old_rays, new_rays = (
+        dc.read_table(t.artifact_dir / "rays.parquet", dc.RAYS).sort_by(key).to_pydict()
+        for t in (split, new)
+    )
+    assert len(new_rays["frame_id"]) == 4 * (64 // 8) * (48 // 8)
+    assert ["test/" + f for f in new_rays.pop("frame_id")] == old_rays.pop("frame_id")
+    assert new_rays == old_rays
+    ingested = dc.read_table(art / "demo/IngestQueries/latest/queries.parquet", dc.QUERIES)
+    scene = dc.read_table(art / "demo/IngestScene/latest/frames.parquet", dc.FRAMES)
+    test = [i for i, s in enumerate(scene.column("split").to_pylist()) if s == "test"]
+    for k in ("width", "height", "fx", "fy", "cx", "cy"):
+        assert ingested.column(k).to_pylist() == scene.column(k).take(test).to_pylist(), k
+    old = read_poses(split.artifact_dir / "poses.parquet")
+    assert all(got[f][0] == old[f"test/{f}"][0] for f in got)
+    npr = pipeline.RefinePoses(scene="demo", queries=str(folder))
+    refined = read_poses(npr.artifact_dir / "poses.parquet")
+    assert sorted(refined) == sorted(got)
+    assert {r[0] for r in refined.values()} <= {"refined", "kept_unrefined", "failed"}
 
 
 def test_ablation_switch_rekeys_training_only(roots):
