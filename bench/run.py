@@ -165,12 +165,13 @@ def run_solver() -> dict:
     return solver.main(repeats=30)
 
 
-def run_scaling(preset: str, out: Path) -> list[dict]:
+def run_scaling(preset: str, out: Path):
+    """The 1x, 2x, 4x rows, each yielded as soon as its map is built."""
     import pipeline
     from nacr_core import demo, presets
 
     base = presets.resolve(preset, "demo", demo.DemoConfig)
-    rows = []
+    first = None
     for factor in (1, 2, 4):
         cfg = demo.DemoConfig(
             **{**base.__dict__, "frames_per_sequence": base.frames_per_sequence * factor}
@@ -186,20 +187,18 @@ def run_scaling(preset: str, out: Path) -> list[dict]:
             ):
                 raise RuntimeError("MapScene failed in the scaling run")
             ms = [_manifest(root / "artifacts", "demo", st) for st in STAGES[:7]]
-        rows.append(
-            {
-                "bench": "scaling",
-                "preset": preset,
-                "factor": factor,
-                "mapping_frames": base.frames_per_sequence * factor * base.mapping_sequences,
-                "map_s": sum(m["duration_s"] for m in ms),
-                "map_peak_mb": max(m.get("peak_rss_mb") or 0 for m in ms),
-            }
-        )
-    for r in rows:
-        r["time_ratio"] = r["map_s"] / rows[0]["map_s"]
-        r["memory_ratio"] = r["map_peak_mb"] / rows[0]["map_peak_mb"]
-    return rows
+        row = {
+            "bench": "scaling",
+            "preset": preset,
+            "factor": factor,
+            "mapping_frames": base.frames_per_sequence * factor * base.mapping_sequences,
+            "map_s": sum(m["duration_s"] for m in ms),
+            "map_peak_mb": max(m.get("peak_rss_mb") or 0 for m in ms),
+        }
+        first = first or row
+        row["time_ratio"] = row["map_s"] / first["map_s"]
+        row["memory_ratio"] = row["map_peak_mb"] / first["map_peak_mb"]
+        yield row
 
 
 def table(rows: list[dict], keys: list[str]) -> str:

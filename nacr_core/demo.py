@@ -147,10 +147,13 @@ def intrinsics(config: DemoConfig) -> np.ndarray:
 
 
 def generate(root: Path, config: DemoConfig) -> Path:
-    """Write the demo scene in ACE layout under `root` (atomically) and return it."""
+    """Write the demo scene in ACE layout under `root` (atomically) and return it. A demo
+    generated there with another config (e.g. another preset's size) is replaced."""
     root = Path(root)
     if (root / "demo.json").is_file():
-        return root
+        if json.loads((root / "demo.json").read_text()) == asdict(config):
+            return root
+        log.info("demo: %s holds another config's scene; regenerating it", root)
     rng = np.random.default_rng(config.seed + 1)
     K = intrinsics(config)
     seqs = [
@@ -178,6 +181,7 @@ def generate(root: Path, config: DemoConfig) -> Path:
         )
     )
     tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:6]}")
+    old = root.with_name(f".{root.name}.old-{uuid.uuid4().hex[:6]}")
     for split, _, _, _ in seqs:
         for sub in ("rgb", "poses", "calibration"):
             (tmp / split / sub).mkdir(parents=True, exist_ok=True)
@@ -195,13 +199,16 @@ def generate(root: Path, config: DemoConfig) -> Path:
             log.info("demo: rendered %s/%s (%d frames)", split, seq, len(traj))
         (tmp / "demo.json").write_text(json.dumps(asdict(config), indent=2))
         root.parent.mkdir(parents=True, exist_ok=True)
+        if root.is_dir():
+            os.rename(root, old)  # the other config's scene, removed once ours is in place
         try:
             os.rename(tmp, root)
-        except OSError:  # a concurrent generator won the race; its scene is identical
-            if not (root / "demo.json").is_file():
+        except OSError:  # a concurrent generator won the race
+            if json.loads((root / "demo.json").read_text()) != asdict(config):
                 raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
     return root
 
 

@@ -27,6 +27,11 @@ class RefineConfig:
     """RANSAC reprojection threshold in pixels."""
     min_accumulation: float = 0.9
     """Rendered opacity below which a keypoint's depth is not trusted."""
+    max_depth_step: float = 0.05
+    """A keypoint whose 3x3 depth neighbourhood spans more than this fraction of its depth
+    (max / min - 1) sits on a depth edge, where a lifted point may land on either surface,
+    and is not lifted (0: off). Measured at `cpu` (NPR median): fox 0.183 deg / 0.47% without,
+    0.112 deg / 0.23% with; temple_ring 2.95 / 8.3% -> 1.46 / 5.3%; demo unchanged."""
     anchors: int = 2
     """Mapping frames nearest the estimate matched in the first round (0: renders only)."""
     joint_anchors: bool = False
@@ -107,6 +112,28 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
     return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
 
 
+def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
+    """World points of a view's keypoints from its depth map: (kept mask (N,), points (M, 3)).
+    A keypoint is kept where its depth is finite and positive, the opacity reaches
+    min_accumulation and (max_depth_step) it is not on a depth edge."""
+    # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
+    mx, my = (uv_N2[:, 0] - 0.5).astype(np.float32), (uv_N2[:, 1] - 0.5).astype(np.float32)
+    d32 = depth.astype(np.float32)
+    z = cv2.remap(d32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    z = z.ravel().astype(np.float64)
+    a = cv2.remap(
+        acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+    ).ravel()
+    good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
+    if config.max_depth_step > 0:
+        k = np.ones((3, 3), np.uint8)
+        step = cv2.dilate(d32, k) / np.maximum(cv2.erode(d32, k), 1e-9) - 1
+        px = np.clip(uv_N2.astype(int), 0, [d32.shape[1] - 1, d32.shape[0] - 1])
+        good &= step[px[:, 1], px[:, 0]] <= config.max_depth_step
+    X = centre_3 + (geo.cam_directions(uv_N2[good], K_33) @ R_wfc_33.T) * z[good, None]
+    return good, X
+
+
 def correspondences(query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
     """2D-3D matches of the query to a source view with known depth (a render at the estimate,
     or an anchor mapping frame with its rendered depth): SIFT matches whose source keypoint is
@@ -116,22 +143,9 @@ def correspondences(query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src
     n = len(q_uv)
     if n < config.min_inliers:
         return *none, n, f"{n} matches (< {config.min_inliers})"
-    # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
-    mx, my = (s_uv[:, 0] - 0.5).astype(np.float32), (s_uv[:, 1] - 0.5).astype(np.float32)
-    z = (
-        cv2.remap(
-            src_depth.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
-        .ravel()
-        .astype(np.float64)
-    )
-    a = cv2.remap(
-        src_acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-    ).ravel()
-    good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
+    good, X = lift(s_uv, src_depth, src_acc, src_K_33, src_R, src_c, config)
     if good.sum() < config.min_inliers:
         return *none, n, f"{int(good.sum())} matches with reliable depth"
-    X = src_c + (geo.cam_directions(s_uv[good], src_K_33) @ src_R.T) * z[good, None]
     return q_uv[good], X, n, None
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import luigi
@@ -161,7 +162,9 @@ class LocalizeQueries(_Queries, _RegressorStage):
 class RefinePoses(_Queries, _RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
-    CODE_VERSION = 3  # 2: NCC validation of refined poses; 3: median depth, anchor frames
+    # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
+    # keypoints are not lifted, seconds include the anchors' preparation
+    CODE_VERSION = 4
     STAGE = "stage2"
     resources = {}
 
@@ -208,6 +211,7 @@ class RefinePoses(_Queries, _RegressorStage):
                     )
                 )
                 continue
+            t0 = time.time()  # the anchors' first renders and self-checks count too
             anchors = bank.near(R, c)
             ref = refine.refine(model, qs.image(i), qs.K_N33[i], R, c, cfg, anchors=anchors)
             rows.append(
@@ -219,7 +223,7 @@ class RefinePoses(_Queries, _RegressorStage):
                     inliers=ref.inliers,
                     matches=ref.matches,
                     mean_confidence=row["mean_confidence"],
-                    seconds=ref.seconds + row["seconds"],
+                    seconds=time.time() - t0 + row["seconds"],
                     note=ref.note,
                 )
             )

@@ -304,6 +304,20 @@ def test_demo_is_deterministic_and_pixels_show_the_hit_surface(tmp_path):
     assert img.std() > 10
 
 
+def test_demo_with_another_config_is_regenerated(tmp_path):
+    small = demo.DemoConfig(width=32, height=24, frames_per_sequence=3, query_frames=2)
+    root = demo.generate(tmp_path / "demo", small)
+    mtime = (root / "demo.json").stat().st_mtime_ns
+    assert demo.generate(root, small) == root and (root / "demo.json").stat().st_mtime_ns == mtime
+    big = demo.DemoConfig(width=40, height=30, frames_per_sequence=5, query_frames=2)
+    demo.generate(root, big)  # e.g. the scene of another preset in the same data root
+    scene = datasets.load_scene(root)
+    assert len(scene.split("train")) == 10 and {(f.width, f.height) for f in scene.frames} == {
+        (40, 30)
+    }
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]  # nothing left aside
+
+
 def _query_folder(d: Path, lines: str, names=("a.png", "b.png"), size=(80, 60)) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)

@@ -129,3 +129,21 @@ def test_anchor_self_check_rejects_wrong_depth():
     R, c = mapping[3]
     assert bank.near(R, c) == []  # depth 15% off: no anchor recovers its neighbour's pose
     assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks.values())
+
+
+def test_lift_closed_form_and_depth_edges():
+    """Keypoints lift to centre + unit ray * depth; those on a depth edge (a wall at 1 m in
+    front of one at 2 m) or on thin opacity are not lifted."""
+    K = geo.intrinsics_matrix(50.0, 50.0, 20.0, 15.0)
+    R = geo.rotation_from_axis_angle(np.array([0.1, -0.2, 0.05]))
+    c = np.array([0.3, -0.1, 1.0])
+    depth = np.where(np.arange(40)[None, :] < 20, 1.0, 2.0) * np.ones((30, 1))
+    acc = np.ones((30, 40))
+    acc[:5] = 0.5
+    uv = np.array([[5.5, 10.5], [30.5, 20.5], [19.5, 10.5], [20.5, 12.5], [8.5, 2.5]])
+    good, X = refine.lift(uv, depth, acc, K, R, c, refine.RefineConfig())
+    assert good.tolist() == [True, True, False, False, False]
+    want = c + (geo.cam_directions(uv[:2], K) @ R.T) * np.array([[1.0], [2.0]])
+    np.testing.assert_allclose(X, want, atol=1e-12)
+    off = refine.RefineConfig(max_depth_step=0.0)  # edges kept: the pixels beside the edge
+    assert refine.lift(uv, depth, acc, K, R, c, off)[0].tolist() == [True, True, True, True, False]
