@@ -518,16 +518,42 @@ class TrainingViews:
     centres: list[np.ndarray]
     appearance_ids: list[int] = field(default_factory=list)
 
-    def rays(self):
-        os_, ds, cs, ids = [], [], [], []
-        for i, img in enumerate(self.images):
-            h, w = img.shape[:2]
-            o, d = pixel_rays(self.K[i], self.R_world_from_cam[i], self.centres[i], w, h)
-            os_.append(o)
-            ds.append(d)
-            cs.append(img.reshape(-1, 3).astype(np.float32) / 255.0)
-            ids.append(np.full(len(o), self.appearance_ids[i] if self.appearance_ids else i))
-        return (np.concatenate(os_), np.concatenate(ds), np.concatenate(cs), np.concatenate(ids))
+    def sampler(self) -> RaySampler:
+        return RaySampler(self)
+
+
+class RaySampler:
+    """Every pixel of the views as a ray, made when it is drawn: memory is the images' uint8
+    pixels (3 bytes a ray), not ~100 bytes of float origins, directions and colours."""
+
+    def __init__(self, views: TrainingViews):
+        self.width = np.array([im.shape[1] for im in views.images])
+        counts = np.array([im.shape[0] * im.shape[1] for im in views.images])
+        self.starts = np.concatenate([[0], np.cumsum(counts)])
+        self.n = int(self.starts[-1])
+        self.rgb = torch.as_tensor(np.concatenate([im.reshape(-1, 3) for im in views.images]))
+        self.K_inv = np.linalg.inv(np.asarray(views.K, dtype=np.float64))
+        self.R = np.asarray(views.R_world_from_cam, dtype=np.float64)
+        self.c = np.asarray(views.centres, dtype=np.float64)
+        ids = views.appearance_ids or list(range(len(views.images)))
+        self.ids = np.asarray(ids, dtype=np.int64)
+
+    def rays(self, pick):
+        """Rays of flat pixel indices `pick`: world origins (P, 3), unit directions (P, 3)
+        (float32 tensors), colours in [0, 1] (P, 3) and appearance ids (P,)."""
+        pick = np.asarray(pick, dtype=np.int64)
+        img = np.searchsorted(self.starts, pick, side="right") - 1
+        local = pick - self.starts[img]
+        w = self.width[img]
+        uv1 = np.stack([local % w + 0.5, local // w + 0.5, np.ones(len(pick))], 1)
+        d = np.einsum("nij,nj->ni", self.K_inv[img], uv1)
+        d = np.einsum("nij,nj->ni", self.R[img], d / np.linalg.norm(d, axis=1, keepdims=True))
+        return (
+            torch.as_tensor(self.c[img]).float(),
+            torch.as_tensor(d).float(),
+            self.rgb[torch.as_tensor(pick)].float() / 255.0,
+            torch.as_tensor(self.ids[img]),
+        )
 
 
 def psnr(a, b) -> float:
@@ -551,27 +577,25 @@ def fit(
     centre, scale, kind = normalisation(np.array(train.centres), config, content_N3)
     (progress or log.info)(f"nerf: {kind}-centric normalisation, scale {scale:.4g}")
     model = SceneNerf(config, len(train.images), centre, scale).to(device)
-    o, d, rgb, ids = (torch.as_tensor(a) for a in train.rays())
-    o, d, rgb = o.float(), d.float(), rgb.float()
-    ids = ids.long()
-    o_n = (o - torch.as_tensor(centre).float()) * scale
+    rays = train.sampler()
+    centre_t = torch.as_tensor(centre).float()
     eval_batch = None
     if held_out is not None and held_out.images:
-        ho, hd, hc, _ = (torch.as_tensor(a) for a in held_out.rays())
-        pick = torch.randperm(len(ho), generator=gen)[: config.eval_rays]
-        eval_batch = (ho[pick].float().to(device), hd[pick].float().to(device), hc[pick].numpy())
+        ho = held_out.sampler()
+        pick = torch.randperm(ho.n, generator=gen)[: config.eval_rays]
+        eo, ed, ec, _ = ho.rays(pick.numpy())
+        eval_batch = (eo.to(device), ed.to(device), ec.numpy())
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, eps=1e-15)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=0.1 ** (1 / max(config.steps, 1)))
     rows, t0 = [], time.time()
-    n = len(o)
     for step in range(1, config.steps + 1):
-        pick = torch.randint(0, n, (config.rays_per_batch,), generator=gen)
-        bo, bd = o_n[pick].to(device), d[pick].to(device)
-        target = rgb[pick].to(device)
+        pick = torch.randint(0, rays.n, (config.rays_per_batch,), generator=gen)
+        bo, bd, target, bids = rays.rays(pick.numpy())
+        bo, bd, target = ((bo - centre_t) * scale).to(device), bd.to(device), target.to(device)
         out = model.render_normalised(
             bo,
             bd,
-            model.appearance(ids[pick].to(device)),
+            model.appearance(bids.to(device)),
             jitter=True,
             gen=gen if device == "cpu" else None,
         )

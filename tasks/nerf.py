@@ -29,7 +29,7 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 2
+    CODE_VERSION = 3  # 2: content-aware normalisation; 3: rays made when drawn
     resources = {"gpu": 1}
 
     def requires(self):

@@ -119,3 +119,21 @@ def test_normalisation_object_and_scene_centric():
         assert scale == pytest.approx(0.5)  # the cameras are 1 from their centroid
     off = dataclasses.replace(cfg, object_camera_radius=0.0)
     assert nerf.normalisation(cams, off, obj_centre + 0.1 * ball)[2] == "scene"
+
+
+def test_ray_sampler_matches_every_pixels_ray():
+    """Rays made when drawn equal the rays of every pixel of two views of different sizes."""
+    rng = np.random.default_rng(1)
+    Ks = [geo.intrinsics_matrix(30, 31, 8, 6), geo.intrinsics_matrix(40, 40, 10.5, 7.5)]
+    Rs = [geo.rotation_from_axis_angle(rng.normal(size=3)) for _ in range(2)]
+    cs = [rng.normal(size=3) for _ in range(2)]
+    imgs = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in ((12, 16), (15, 21))]
+    views = nerf.TrainingViews(imgs, Ks, Rs, cs, [3, 7])
+    o, d, rgb, ids = views.sampler().rays(np.arange(12 * 16 + 15 * 21))
+    for k, (lo, hi) in enumerate([(0, 192), (192, 192 + 315)]):
+        h, w = imgs[k].shape[:2]
+        ow, dw = nerf.pixel_rays(Ks[k], Rs[k], cs[k], w, h)
+        np.testing.assert_allclose(o[lo:hi].numpy(), ow, atol=1e-6)
+        np.testing.assert_allclose(d[lo:hi].numpy(), dw, atol=1e-6)
+        np.testing.assert_array_equal(rgb[lo:hi].numpy(), imgs[k].reshape(-1, 3) / np.float32(255))
+        assert set(ids[lo:hi].tolist()) == {[3, 7][k]}
