@@ -16,7 +16,6 @@ import os
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import asdict
 from pathlib import Path
 
 import luigi
@@ -177,8 +176,7 @@ def run_scaling(preset: str, out: Path):
             **{**base.__dict__, "frames_per_sequence": base.frames_per_sequence * factor}
         )
         root = out / f"scaling-x{factor}"
-        scene_row = out / "data" / "demo" / "demo.json"
-        if scene_row.is_file() and json.loads(scene_row.read_text()) == asdict(cfg):
+        if demo.generated_with(out / "data" / "demo", cfg):
             root = out  # the demo scene row's own map: reused, not rebuilt
         demo.generate(root / "data" / "demo", cfg)
         with roots(root / "data", root / "artifacts", preset):

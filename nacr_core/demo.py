@@ -146,13 +146,19 @@ def intrinsics(config: DemoConfig) -> np.ndarray:
     return geo.intrinsics_matrix(f, f, config.width / 2, config.height / 2)
 
 
+def generated_with(root: Path, config: DemoConfig) -> bool:
+    """Whether `root` holds the demo scene generated with `config`."""
+    f = Path(root) / "demo.json"
+    return f.is_file() and json.loads(f.read_text()) == asdict(config)
+
+
 def generate(root: Path, config: DemoConfig) -> Path:
     """Write the demo scene in ACE layout under `root` (atomically) and return it. A demo
     generated there with another config (e.g. another preset's size) is replaced."""
     root = Path(root)
+    if generated_with(root, config):
+        return root
     if (root / "demo.json").is_file():
-        if json.loads((root / "demo.json").read_text()) == asdict(config):
-            return root
         log.info("demo: %s holds another config's scene; regenerating it", root)
     rng = np.random.default_rng(config.seed + 1)
     K = intrinsics(config)
@@ -204,7 +210,7 @@ def generate(root: Path, config: DemoConfig) -> Path:
         try:
             os.rename(tmp, root)
         except OSError:  # a concurrent generator won the race
-            if json.loads((root / "demo.json").read_text()) != asdict(config):
+            if not generated_with(root, config):
                 raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

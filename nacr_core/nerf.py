@@ -568,14 +568,15 @@ def fit(
     seed: int = 0,
     held_out: TrainingViews | None = None,
     progress=None,
-    content_N3: np.ndarray | None = None,
+    normalised: tuple[np.ndarray, float] | None = None,
 ) -> tuple[SceneNerf, list[dict]]:
-    """Fit a SceneNerf to the training views (`content_N3`: scene points for the
-    normalisation). Returns the model and log rows (step, seconds, metric, value)."""
+    """Fit a SceneNerf to the training views (`normalised`: (centre, scale) from
+    `normalisation`; default: the cameras' rule). Returns the model and log rows
+    (step, seconds, metric, value)."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
     torch.manual_seed(seed)
-    centre, scale, kind = normalisation(np.array(train.centres), config, content_N3)
-    (progress or log.info)(f"nerf: {kind}-centric normalisation, scale {scale:.4g}")
+    centre, scale = normalised or normalisation(np.array(train.centres), config)[:2]
+    (progress or log.info)(f"nerf: normalisation scale {scale:.4g}")
     model = SceneNerf(config, len(train.images), centre, scale).to(device)
     rays = train.sampler()
     centre_t = torch.as_tensor(centre).float()

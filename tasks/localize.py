@@ -83,14 +83,14 @@ class _Queries:
         task = IngestQueries(scene=self.scene, preset=self.preset, queries=self.queries)
         return {"IngestQueries": task}
 
-    def query_frames(self) -> tuple[datasets.FrameSet, list[int]]:
-        """The frames to localize and their indices: the folder's images, or the test split."""
+    def query_frames(self, scene: datasets.FrameSet) -> tuple[datasets.FrameSet, list[int]]:
+        """The frames to localize and their indices: the folder's images, or the test split
+        of `scene` (the IngestScene frames)."""
         if self.queries:
             d = self.upstream_dir("IngestQueries")
             fs = datasets.frame_set(dc.read_table(d / "queries.parquet", dc.QUERIES), d)
             return fs, list(range(len(fs)))
-        fs = frames(self.upstream_dir("IngestScene"))
-        return fs, fs.select("test")
+        return scene, scene.select("test")
 
 
 class LocalizeQueries(_Queries, _RegressorStage):
@@ -112,7 +112,7 @@ class LocalizeQueries(_Queries, _RegressorStage):
 
     def build(self, out_dir: Path) -> dict:
         scene = frames(self.upstream_dir("IngestScene"))
-        fs, queries = self.query_frames()
+        fs, queries = self.query_frames(scene)
         model = regressor.RayRegressor.load(
             self.upstream_dir("TrainStage2") / "regressor.pt", self.torch_device
         )
@@ -181,7 +181,7 @@ class RefinePoses(_Queries, _RegressorStage):
 
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
-        qs, queries = self.query_frames()
+        qs, queries = self.query_frames(fs)
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
         cfg, train = self.config(), fs.select("train")

@@ -47,14 +47,14 @@ class FitNerf(ArtifactTask):
             views.images, fs.K_N33[train], fs.R_N33[train], fs.centres_N3[train],
             classical.ClassicalConfig(),
         ).points_N3  # fmt: skip
-        _, _, kind = nerf.normalisation(fs.centres_N3[train], self.config(), content)
+        centre, scale, kind = nerf.normalisation(fs.centres_N3[train], self.config(), content)
         model, rows = nerf.fit(
             views,
             self.config(),
             self.torch_device,
             seed=seed_of(self.version()),
             held_out=training_views(fs, test) if test else None,
-            content_N3=content,
+            normalised=(centre, scale),
         )
         model.save(out_dir / "nerf.pt")
         write_log(rows, out_dir / "train_log.parquet")
