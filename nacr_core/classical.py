@@ -69,11 +69,28 @@ class ClassicalMap:
     points_N3: np.ndarray
     desc_ND: np.ndarray
     image_of_point_N: np.ndarray
+    """The first of the two mapping images a point was triangulated from."""
+    other_image_N: np.ndarray
+    """The second one."""
+    uv_N22: np.ndarray
+    """The point's keypoint in each of its two images."""
+    angle_deg_N: np.ndarray
+    """Triangulation angle between the two viewing rays."""
+
+    def depth_observations(self, centres_N3: np.ndarray, min_angle_deg: float):
+        """(image index (M,), keypoint uv (M, 2), distance along the unit ray (M,)) of every
+        point seen from at least `min_angle_deg` of baseline, once from each of its images:
+        the sparse depth that supervises the NeRF's geometry."""
+        ok = self.angle_deg_N >= min_angle_deg
+        img = np.concatenate([self.image_of_point_N[ok], self.other_image_N[ok]])
+        uv = np.concatenate([self.uv_N22[ok, 0], self.uv_N22[ok, 1]])
+        X = np.concatenate([self.points_N3[ok]] * 2)
+        return img, uv, np.linalg.norm(X - centres_N3[img], axis=1)
 
 
 def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> ClassicalMap:
     feats = [sift(im) for im in images]
-    pts, descs, owners = [], [], []
+    pts, descs, owners, others, uvs, angles = [], [], [], [], [], []
     for i in range(len(images)):
         dist = np.linalg.norm(centres_N3 - centres_N3[i], axis=1)
         for j in np.argsort(dist)[1 : config.neighbours + 1]:
@@ -90,12 +107,21 @@ def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> Clas
             ei, zi = _reproj_err(Pi, X, ui)
             ej, zj = _reproj_err(Pj, X, uj)
             ok = (ei < config.max_reproj_px) & (ej < config.max_reproj_px) & (zi > 0) & (zj > 0)
+            ri, rj = X[ok] - centres_N3[i], X[ok] - centres_N3[j]
+            cos = (ri * rj).sum(1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1))
             pts.append(X[ok])
             descs.append(feats[i].desc_ND[mt[ok, 0]])
             owners.append(np.full(ok.sum(), i))
+            others.append(np.full(ok.sum(), j))
+            uvs.append(np.stack([ui[ok], uj[ok]], 1))
+            angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
     if not pts:
-        return ClassicalMap(np.zeros((0, 3)), np.zeros((0, 128), np.float32), np.zeros(0, int))
-    return ClassicalMap(np.concatenate(pts), np.concatenate(descs), np.concatenate(owners))
+        none = np.zeros(0, int)
+        return ClassicalMap(
+            np.zeros((0, 3)), np.zeros((0, 128), np.float32), none, none, np.zeros((0, 2, 2)),
+            np.zeros(0),
+        )  # fmt: skip
+    return ClassicalMap(*(np.concatenate(a) for a in (pts, descs, owners, others, uvs, angles)))
 
 
 def localize(cmap: ClassicalMap, rgb: np.ndarray, K_33: np.ndarray, config: ClassicalConfig):

@@ -79,6 +79,13 @@ class NerfConfig:
     """Steps between progress lines / log rows."""
     eval_rays: int = 4096
     """Held-out rays rendered for the PSNR figure in the log."""
+    depth_weight: float = 0.1
+    """Weight of the sparse depth loss (`depth_loss`) on rays through keypoints triangulated
+    from the mapping images at their known poses (0: off)."""
+    depth_rays: int = 256
+    """Sparse-depth rays per step."""
+    depth_min_angle_deg: float = 2.0
+    """Triangulated points seen with less baseline than this do not supervise depth."""
 
 
 # ----------------------------------------------------------------------------- hash grid
@@ -291,6 +298,16 @@ def median_depth(t_RS1: torch.Tensor, w_RS: torch.Tensor) -> torch.Tensor:
     frac = ((half - before) / w_RS.gather(-1, k).clamp_min(1e-9)).clamp(0, 1)
     t0, t1 = t_RS1.gather(-1, k), t_RS1.gather(-1, k + 1)
     return (t0 + frac * (t1 - t0))[..., 0]
+
+
+def depth_loss(t_RS1: torch.Tensor, w_RS: torch.Tensor, z_R: torch.Tensor) -> torch.Tensor:
+    """Sparse depth supervision: the expected error of the ray's termination against the
+    known depth z, each bin's error relative to z and capped at 1, and a ray that stops
+    nowhere (1 - accumulation) counted at the cap. Smallest when all weight lies in the bin
+    that holds z; every bin's weight gets a gradient, wherever the mass sits now."""
+    mid = (t_RS1[..., 1:] + t_RS1[..., :-1]) / 2
+    err = ((mid - z_R[:, None]).abs() / z_R[:, None]).clamp(max=1.0)
+    return ((w_RS * err).sum(-1) + (1 - w_RS.sum(-1)).clamp_min(0)).mean()
 
 
 def interlevel_loss(s_nerf, w_nerf, s_prop_list, w_prop_list) -> torch.Tensor:
@@ -545,13 +562,18 @@ class RaySampler:
         img = np.searchsorted(self.starts, pick, side="right") - 1
         local = pick - self.starts[img]
         w = self.width[img]
-        uv1 = np.stack([local % w + 0.5, local // w + 0.5, np.ones(len(pick))], 1)
+        o, d, ids = self.rays_at(img, np.stack([local % w + 0.5, local // w + 0.5], 1))
+        return o, d, self.rgb[torch.as_tensor(pick)].float() / 255.0, ids
+
+    def rays_at(self, img, uv_P2):
+        """Rays through sub-pixel points `uv_P2` of views `img`: origins, unit directions,
+        appearance ids."""
+        uv1 = np.concatenate([uv_P2, np.ones((len(uv_P2), 1))], 1)
         d = np.einsum("nij,nj->ni", self.K_inv[img], uv1)
         d = np.einsum("nij,nj->ni", self.R[img], d / np.linalg.norm(d, axis=1, keepdims=True))
         return (
             torch.as_tensor(self.c[img]).float(),
             torch.as_tensor(d).float(),
-            self.rgb[torch.as_tensor(pick)].float() / 255.0,
             torch.as_tensor(self.ids[img]),
         )
 
@@ -569,9 +591,12 @@ def fit(
     held_out: TrainingViews | None = None,
     progress=None,
     normalised: tuple[np.ndarray, float] | None = None,
+    sparse_depth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[SceneNerf, list[dict]]:
     """Fit a SceneNerf to the training views (`normalised`: (centre, scale) from
-    `normalisation`; default: the cameras' rule). Returns the model and log rows
+    `normalisation`; default: the cameras' rule). `sparse_depth`: (view index (M,), keypoint
+    uv (M, 2), world distance along the unit ray (M,)) of triangulated keypoints, fitted with
+    `depth_loss` at `config.depth_weight`. Returns the model and log rows
     (step, seconds, metric, value)."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
     torch.manual_seed(seed)
@@ -588,10 +613,20 @@ def fit(
         eval_batch = (eo.to(device), ed.to(device), ec.numpy())
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, eps=1e-15)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=0.1 ** (1 / max(config.steps, 1)))
+    use_depth = sparse_depth is not None and len(sparse_depth[0]) > 0 and config.depth_weight > 0
+    if use_depth:
+        (progress or log.info)(f"nerf: sparse depth at {len(sparse_depth[0])} keypoints")
     rows, t0 = [], time.time()
+    B = config.rays_per_batch
     for step in range(1, config.steps + 1):
-        pick = torch.randint(0, rays.n, (config.rays_per_batch,), generator=gen)
+        pick = torch.randint(0, rays.n, (B,), generator=gen)
         bo, bd, target, bids = rays.rays(pick.numpy())
+        if use_depth:  # sparse-depth rays ride in the same batch, after the colour rays
+            j = torch.randint(0, len(sparse_depth[0]), (config.depth_rays,), generator=gen)
+            j = j.numpy()
+            do, dd, dids = rays.rays_at(sparse_depth[0][j], sparse_depth[1][j])
+            bo, bd, bids = torch.cat([bo, do]), torch.cat([bd, dd]), torch.cat([bids, dids])
+            z = torch.as_tensor(sparse_depth[2][j] * scale).float().to(device)
         bo, bd, target = ((bo - centre_t) * scale).to(device), bd.to(device), target.to(device)
         out = model.render_normalised(
             bo,
@@ -600,7 +635,7 @@ def fit(
             jitter=True,
             gen=gen if device == "cpu" else None,
         )
-        loss_rgb = F.mse_loss(out["rgb"], target)
+        loss_rgb = F.mse_loss(out["rgb"][:B], target)
         s = out["s"]
         loss = (
             loss_rgb
@@ -608,6 +643,8 @@ def fit(
             * interlevel_loss(s, out["weights"], out["s_props"], out["w_props"])
             + config.distortion_weight * distortion_loss(s, out["weights"])
         )
+        if use_depth:
+            loss = loss + config.depth_weight * depth_loss(out["t"][B:], out["weights"][B:], z)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -12,7 +12,7 @@ PRESETS: dict[str, dict[str, dict]] = {
     "cpu": {
         "ingest": {"long_side": 192},
         "demo": {"width": 192, "height": 144},
-        "nerf": {"steps": 2500, "rays_per_batch": 1024},
+        "nerf": {"steps": 2500, "rays_per_batch": 1024, "depth_rays": 128},
         "novel_views": {"synthetic_proportion": 0.5},
         "regressor": {"patch": 8, "width": 96},
         "stage1": {"steps": 2500, "lr": 5e-4},

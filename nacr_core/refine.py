@@ -34,10 +34,11 @@ class RefineConfig:
     0.112 deg / 0.23% with; temple_ring 2.95 / 8.3% -> 1.46 / 5.3%; demo unchanged."""
     anchors: int = 2
     """Mapping frames nearest the estimate matched in the first round (0: renders only)."""
-    joint_anchors: bool = False
-    """Solve every render round's PnP jointly with the anchors' 2D-3D matches (demo at `cpu`:
-    median 0.38 deg / 1.23% of scale against 0.39 deg / 1.33% without; off by default until
-    measured on more scenes)."""
+    joint_anchors: bool = True
+    """Solve every render round's PnP jointly with the anchors' 2D-3D matches, so the rounds
+    against renders keep the real-to-real matches. Measured on fox at `cpu` (NeRF fitted with
+    sparse depth; 9 queries started 3 deg / 3% of scale off): 0.064 deg / 0.15% with, 0.112 /
+    0.23% without (the render rounds alone drift: anchors only, 0.073 / 0.23%)."""
     anchor_max_rot_deg: float = 1.5
     """An anchor is trusted only if its rendered depth recovers a neighbouring mapping frame's
     known pose to within this rotation error..."""

@@ -163,8 +163,8 @@ class RefinePoses(_Queries, _RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
     # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
-    # keypoints are not lifted, seconds include the anchors' preparation
-    CODE_VERSION = 4
+    # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors
+    CODE_VERSION = 5
     STAGE = "stage2"
     resources = {}
 

@@ -29,7 +29,7 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 3  # 2: content-aware normalisation; 3: rays made when drawn
+    CODE_VERSION = 4  # 2: content-aware normalisation; 3: rays made when drawn; 4: sparse depth
     resources = {"gpu": 1}
 
     def requires(self):
@@ -43,11 +43,14 @@ class FitNerf(ArtifactTask):
         train, test = fs.select("train"), fs.select("test")
         views = training_views(fs, train)
         # scene content for the normalisation: SIFT points triangulated from the known poses
-        content = classical.build_map(
+        # and for sparse depth supervision
+        cmap = classical.build_map(
             views.images, fs.K_N33[train], fs.R_N33[train], fs.centres_N3[train],
             classical.ClassicalConfig(),
-        ).points_N3  # fmt: skip
+        )  # fmt: skip
+        content = cmap.points_N3
         centre, scale, kind = nerf.normalisation(fs.centres_N3[train], self.config(), content)
+        sparse = cmap.depth_observations(fs.centres_N3[train], self.config().depth_min_angle_deg)
         model, rows = nerf.fit(
             views,
             self.config(),
@@ -55,6 +58,7 @@ class FitNerf(ArtifactTask):
             seed=seed_of(self.version()),
             held_out=training_views(fs, test) if test else None,
             normalised=(centre, scale),
+            sparse_depth=sparse,
         )
         model.save(out_dir / "nerf.pt")
         write_log(rows, out_dir / "train_log.parquet")
@@ -70,6 +74,7 @@ class FitNerf(ArtifactTask):
             "steps": self.config().steps,
             "normalisation": kind,
             "content_points": len(content),
+            "depth_keypoints": len(sparse[0]),
         }
 
 
