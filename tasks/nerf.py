@@ -49,11 +49,12 @@ class FitNerf(ArtifactTask):
             classical.ClassicalConfig(),
         )  # fmt: skip
         content = cmap.points_N3
-        centre, scale, kind = nerf.normalisation(fs.centres_N3[train], self.config(), content)
-        sparse = cmap.depth_observations(fs.centres_N3[train], self.config().depth_min_angle_deg)
+        cfg = self.config()
+        centre, scale, kind = nerf.normalisation(fs.centres_N3[train], cfg, content)
+        sparse = cmap.depth_observations(fs.centres_N3[train], cfg.depth_min_angle_deg)
         model, rows = nerf.fit(
             views,
-            self.config(),
+            cfg,
             self.torch_device,
             seed=seed_of(self.version()),
             held_out=training_views(fs, test) if test else None,
@@ -71,7 +72,7 @@ class FitNerf(ArtifactTask):
         return {
             "heldout_psnr": float(np.mean(psnrs)) if psnrs else None,
             "train_psnr": last(rows, "train_psnr"),
-            "steps": self.config().steps,
+            "steps": cfg.steps,
             "normalisation": kind,
             "content_points": len(content),
             "depth_keypoints": len(sparse[0]),

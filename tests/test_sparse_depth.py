@@ -48,7 +48,7 @@ def _plane_image(K, R, c, w, h, texture):
     X = o + s[:, None] * d
     mx = (100 * X[:, 0] + 200).reshape(h, w).astype(np.float32)
     my = (100 * X[:, 1] + 200).reshape(h, w).astype(np.float32)
-    return cv2.remap(texture, mx, my, cv2.INTER_LINEAR), s.reshape(h, w)
+    return cv2.remap(texture, mx, my, cv2.INTER_LINEAR)
 
 
 def test_triangulated_depth_observations_lie_on_the_plane():
@@ -59,9 +59,7 @@ def test_triangulated_depth_observations_lie_on_the_plane():
     centres = np.array([[x, 0.1 * x, -2.0] for x in (-0.3, -0.1, 0.1, 0.3)])
     Rs = np.array([look_at(c, np.zeros(3), up_3=(0, -1, 0)) for c in centres])
     renders = [_plane_image(K, R, c, 160, 120, texture) for R, c in zip(Rs, centres)]
-    cmap = classical.build_map(
-        [r[0] for r in renders], np.array([K] * 4), Rs, centres, classical.ClassicalConfig()
-    )
+    cmap = classical.build_map(renders, np.array([K] * 4), Rs, centres, classical.ClassicalConfig())
     assert len(cmap.points_N3) > 100
     np.testing.assert_allclose(np.median(np.abs(cmap.points_N3[:, 2])), 0, atol=0.01)
     # triangulation angles by the law of cosines in the triangle point, camera i, camera j
@@ -73,10 +71,8 @@ def test_triangulated_depth_observations_lie_on_the_plane():
     img, uv, dist = cmap.depth_observations(centres, min_angle_deg=0.0)
     assert len(img) == 2 * len(cmap.points_N3)
     # each observation's distance is the plane's depth along that keypoint's ray
-    true = []
-    for i, (u, v) in zip(img, uv):
-        ray = Rs[i] @ geo.cam_directions(np.array([[u, v]]), K)[0]
-        true.append(-centres[i, 2] / ray[2])
+    rays = np.einsum("nij,nj->ni", Rs[img], geo.cam_directions(uv, K))
+    true = -centres[img, 2] / rays[:, 2]
     assert np.median(np.abs(dist - true) / true) < 0.01
     # pairs closer than 6 deg of baseline (neighbours here are ~5.8 deg apart) are dropped
     kept = cmap.depth_observations(centres, min_angle_deg=6.0)[0]
