@@ -96,14 +96,18 @@ class _Gather(torch.autograd.Function):
     def forward(ctx, table, idx):
         ctx.save_for_backward(idx)
         ctx.rows = table.shape[0]
-        return table[idx]
+        # index_select: ~2x advanced indexing on CPU
+        return table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
 
     @staticmethod
     def backward(ctx, grad):
         (idx,) = ctx.saved_tensors
+        idx, grad = idx.reshape(-1).long(), grad.reshape(-1, grad.shape[-1])
+        if grad.device.type == "cpu":  # one weighted bincount a feature: ~2x index_add_ on CPU
+            cols = [torch.bincount(idx, grad[:, f], ctx.rows) for f in range(grad.shape[1])]
+            return torch.stack(cols, 1).to(grad.dtype), None
         g = torch.zeros(ctx.rows, grad.shape[-1], dtype=grad.dtype, device=grad.device)
-        g.index_add_(0, idx.reshape(-1).long(), grad.reshape(-1, grad.shape[-1]))
-        return g, None
+        return g.index_add_(0, idx, grad), None
 
 
 PRIMES = (1, 2654435761, 805459861)
@@ -126,6 +130,11 @@ class HashEncoding(nn.Module):
         sizes = [(r + 1) ** 3 if dn else size for r, dn in zip(res, dense)]
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         self.mask = size - 1
+        # corner hashes in int32: (res + 1) * (prime & mask) stays below 2^31
+        if (max(res) + 1) * self.mask >= 2**31:
+            raise ValueError(f"hash table 2^{log2_table} at resolution {max(res)}: too large")
+        primes = torch.tensor(PRIMES, dtype=torch.int64) & self.mask
+        self.register_buffer("primes", primes.int(), persistent=False)
         for name, sel in (("d", dense), ("h", [not x for x in dense])):
             r = torch.tensor([x for x, k in zip(res, sel) if k], dtype=torch.int64)
             off = torch.tensor([x for x, k in zip(offsets, sel) if k], dtype=torch.int64)
@@ -135,38 +144,31 @@ class HashEncoding(nn.Module):
         self.out_dim = levels * features
 
     @staticmethod
-    def _axes(x_N3, res_L):
-        """Per-axis corner coordinates (N, L, 3, 2) and trilinear weights (N, L, 3, 2)."""
-        scaled = x_N3[:, None, :] * res_L[None, :, None].to(x_N3.dtype)
-        base = torch.minimum(torch.floor(scaled).clamp_min(0), (res_L - 1)[None, :, None])
-        frac = scaled - base  # differentiable in x
-        base = base.long()
-        pos = torch.stack([base, base + 1], -1)
-        w = torch.stack([1 - frac, frac], -1)
-        return pos, w
-
-    @staticmethod
     def _corners(a):
         """(N, L, 3, 2) per-axis terms -> (N, L, 8) by broadcasting over the 2x2x2 corners."""
         return a[:, :, 0, :, None, None], a[:, :, 1, None, :, None], a[:, :, 2, None, None, :]
 
     def _level_group(self, x_N3, res_L, off_L, dense: bool):
-        pos, w = self._axes(x_N3, res_L)
-        if dense:
-            r1 = (res_L + 1)[None, :, None]
-            scaled = pos * torch.stack([r1 * r1, r1, torch.ones_like(r1)], 2)
-            px, py, pz = self._corners(scaled)
-            idx = (px + py + pz).int()
-        else:
-            primes = torch.tensor(PRIMES, device=pos.device)[None, None, :, None]
-            # (a ^ b ^ c) & m == (a & m) ^ (b & m) ^ (c & m): mask per axis, XOR in int32.
-            px, py, pz = self._corners(((pos * primes) & self.mask).int())
-            idx = px ^ py ^ pz
+        res = res_L.to(x_N3.dtype)[None, :, None]
+        scaled = x_N3[:, None, :] * res
+        base = torch.minimum(torch.floor(scaled).clamp_min(0), res - 1)
+        frac = scaled - base  # differentiable in x
+        b = base.int()
+        off = off_L.int()[None, :, None, None, None]
+        if dense:  # row-major (x, y, z) index: the per-axis terms add
+            r1 = (res_L + 1).int()
+            step = torch.stack([r1 * r1, r1, torch.ones_like(r1)], 1)[None]
+            px, py, pz = self._corners(torch.stack([b * step, b * step + step], -1))
+            idx = px + py + (pz + off)
+        else:  # (a p_a ^ b p_b ^ c p_c) & m == ((a (p_a & m)) & m) ^ ...: int32 without overflow
+            p = self.primes
+            h0 = (b * p) & self.mask
+            px, py, pz = self._corners(torch.stack([h0, (h0 + p) & self.mask], -1))
+            idx = (px ^ py ^ pz) + off
         n, nl = x_N3.shape[0], len(res_L)
-        idx = (idx + off_L.to(idx.dtype)[None, :, None, None, None]).reshape(n * nl, 8)
-        wx, wy, wz = self._corners(w)
+        wx, wy, wz = self._corners(torch.stack([1 - frac, frac], -1))
         weights = (wx * wy * wz).reshape(n * nl, 1, 8)
-        feats = _Gather.apply(self.table, idx)  # (N L, 8, F)
+        feats = _Gather.apply(self.table, idx.reshape(n * nl, 8))  # (N L, 8, F)
         return torch.bmm(weights, feats).reshape(n, nl, -1)
 
     def forward(self, x_N3: torch.Tensor) -> torch.Tensor:
@@ -371,11 +373,19 @@ class SceneNerf(nn.Module):
         return code.expand(n, -1) if code.dim() == 1 else code
 
     # -- fields
-    def field(self, x_N3, d_N3, app_NA):
-        h = self.density_mlp(self.enc(_to_unit_cube(x_N3)))
-        density = F.softplus(h[..., 0] - 1.0)
-        rgb = torch.sigmoid(self.colour_mlp(torch.cat([h[..., 1:], sh_encoding(d_N3), app_NA], -1)))
-        return density, rgb
+    def field(self, x_RS3, d_R3, app_RA):
+        """Density (R, S) and colour (R, S, 3) at S points on each of R rays (direction d,
+        appearance code app). The colour MLP's first layer sees [geometry features, SH(d),
+        app]; the direction and appearance terms are per ray, computed once and broadcast."""
+        R, S = x_RS3.shape[:2]
+        h = self.density_mlp(self.enc(_to_unit_cube(x_RS3.reshape(-1, 3))))
+        density = F.softplus(h[:, 0] - 1.0).reshape(R, S)
+        first, g = self.colour_mlp[0], self.config.geo_features
+        per_ray = F.linear(
+            torch.cat([sh_encoding(d_R3), app_RA], -1), first.weight[:, g:], first.bias
+        )
+        hidden = F.linear(h[:, 1:], first.weight[:, :g]).reshape(R, S, -1) + per_ray[:, None]
+        return density, torch.sigmoid(self.colour_mlp[1:](hidden))
 
     def sample(self, o_R3, d_R3, jitter: bool, gen=None):
         """Proposal sampling in normalised space. Returns field bins t (R, S+1) and extras."""
@@ -411,19 +421,12 @@ class SceneNerf(nn.Module):
         if t_RS1 is None:
             t_RS1, s, s_props, w_props = self.sample(o_R3.detach(), d_R3.detach(), jitter, gen)
             extras = {"s": s, "s_props": s_props, "w_props": w_props}
-        R, S = t_RS1.shape[0], t_RS1.shape[1] - 1
         mid = (t_RS1[..., 1:] + t_RS1[..., :-1]) / 2
-        x = o_R3[:, None] + mid[..., None] * d_R3[:, None]
-        dirs = d_R3[:, None].expand(R, S, 3)
-        dens, rgb = self.field(
-            x.reshape(-1, 3),
-            dirs.reshape(-1, 3),
-            app_RA[:, None].expand(R, S, -1).reshape(R * S, -1),
-        )
-        w = volume_weights(dens.reshape(R, S), t_RS1)
+        dens, rgb = self.field(o_R3[:, None] + mid[..., None] * d_R3[:, None], d_R3, app_RA)
+        w = volume_weights(dens, t_RS1)
         acc = w.sum(-1)
         out = {
-            "rgb": (w[..., None] * rgb.reshape(R, S, 3)).sum(1),
+            "rgb": (w[..., None] * rgb).sum(1),
             "acc": acc,
             "depth": median_depth(t_RS1, w),
             "weights": w,

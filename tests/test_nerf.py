@@ -69,6 +69,66 @@ def test_render_gradient_matches_finite_differences():
         assert g.abs().max() > 1e-4  # the gradient is not trivially zero
 
 
+def _hash_encoding_reference(table, x_N3, levels, log2_table, base_res, max_res):
+    """Multiresolution hash encoding corner by corner, straight from Müller et al. (2022)."""
+    growth = np.exp((np.log(max_res) - np.log(base_res)) / (levels - 1))
+    size, offset, out = 2**log2_table, 0, []
+    for lvl in range(levels):
+        r = int(np.floor(base_res * growth**lvl))
+        dense = (r + 1) ** 3 <= size
+        scaled = x_N3 * r
+        base = torch.minimum(torch.floor(scaled).clamp_min(0), torch.tensor(r - 1.0))
+        frac, base = scaled - base, base.long()
+        feat = 0
+        for corner in range(8):
+            bits = torch.tensor([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+            p = base + bits
+            if dense:
+                i = p[:, 0] * (r + 1) ** 2 + p[:, 1] * (r + 1) + p[:, 2]
+            else:
+                i = (p[:, 0] ^ (p[:, 1] * 2654435761) ^ (p[:, 2] * 805459861)) % size
+            w = torch.where(bits.bool(), frac, 1 - frac).prod(1, keepdim=True)
+            feat = feat + w * table[offset + i]
+        out.append(feat)
+        offset += (r + 1) ** 3 if dense else size
+    assert offset == table.shape[0]
+    return torch.cat(out, 1)
+
+
+def test_hash_encoding_matches_a_corner_by_corner_reference():
+    torch.manual_seed(0)
+    args = (6, 2, 10, 4, 96)  # levels 0-2 dense, 3-5 hashed into 2^10 rows
+    enc = nerf.HashEncoding(*args).double()
+    with torch.no_grad():
+        enc.table.normal_()
+    x = torch.rand(500, 3, dtype=torch.float64)
+    x[:3] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [0.5, 1, 0]])  # the cube's faces
+    weights = torch.randn(500, 12, dtype=torch.float64)
+    (enc(x) * weights).sum().backward()
+    table = enc.table.detach().clone().requires_grad_(True)
+    ref = _hash_encoding_reference(table, x, 6, 10, 4, 96)
+    (ref * weights).sum().backward()
+    assert torch.allclose(enc(x), ref, atol=1e-12)
+    assert torch.allclose(enc.table.grad, table.grad, atol=1e-10)
+    assert (table.grad != 0).sum() > 1000  # the gradient reaches many rows
+
+
+def test_field_colour_is_the_mlp_of_features_direction_and_appearance():
+    torch.manual_seed(0)
+    model = nerf.SceneNerf(dataclasses.replace(SPHERE_NERF, log2_table_size=10), 3).double()
+    x = torch.randn(4, 5, 3, dtype=torch.float64)
+    d = torch.nn.functional.normalize(torch.randn(4, 3, dtype=torch.float64), dim=-1)
+    app = torch.randn(4, model.config.appearance_dim, dtype=torch.float64)
+    density, rgb = model.field(x, d, app)
+    h = model.density_mlp(model.enc(nerf._to_unit_cube(x.reshape(-1, 3)))).reshape(4, 5, -1)
+    inputs = torch.cat(  # every sample's input, the per-ray terms repeated
+        [h[..., 1:], nerf.sh_encoding(d)[:, None].expand(4, 5, 16), app[:, None].expand(4, 5, -1)],
+        -1,
+    )
+    assert torch.allclose(rgb, torch.sigmoid(model.colour_mlp(inputs)), atol=1e-12)
+    assert torch.allclose(density, torch.nn.functional.softplus(h[..., 0] - 1), atol=1e-12)
+
+
 def test_contraction():
     x = torch.randn(1000, 3)
     x = x / x.norm(dim=1, keepdim=True) * torch.rand(1000, 1)  # inside the unit ball
