@@ -89,25 +89,40 @@ class NerfConfig:
 
 
 # ----------------------------------------------------------------------------- hash grid
-class _Gather(torch.autograd.Function):
-    """table[idx] with a scatter-add backward (autograd's embedding backward is slow on CPU)."""
+class _Interp(torch.autograd.Function):
+    """sum_k w[:, k] table[idx[:, k]]: (M, F) from corner indices and weights (M, 8).
+
+    Own backward: the table's gradient is one weighted bincount a feature on CPU (~2x
+    index_add_ there; index_add_ on CUDA), with no (M, 8, F) intermediate; the weights'
+    gradient (needed only where the points themselves carry gradients, as through the frozen
+    NeRF in Stage 2) re-gathers the corner features."""
 
     @staticmethod
-    def forward(ctx, table, idx):
-        ctx.save_for_backward(idx)
-        ctx.rows = table.shape[0]
-        # index_select: ~2x advanced indexing on CPU
-        return table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
+    def forward(ctx, table, idx, w):
+        ctx.save_for_backward(table, idx, w)
+        feats = table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
+        return torch.bmm(w[:, None, :], feats)[:, 0]
 
     @staticmethod
     def backward(ctx, grad):
-        (idx,) = ctx.saved_tensors
-        idx, grad = idx.reshape(-1).long(), grad.reshape(-1, grad.shape[-1])
-        if grad.device.type == "cpu":  # one weighted bincount a feature: ~2x index_add_ on CPU
-            cols = [torch.bincount(idx, grad[:, f], ctx.rows) for f in range(grad.shape[1])]
-            return torch.stack(cols, 1).to(grad.dtype), None
-        g = torch.zeros(ctx.rows, grad.shape[-1], dtype=grad.dtype, device=grad.device)
-        return g.index_add_(0, idx, grad), None
+        table, idx, w = ctx.saved_tensors
+        g_table = g_w = None
+        if ctx.needs_input_grad[0]:
+            flat = idx.reshape(-1).long()
+            if grad.device.type == "cpu":
+                cols = [
+                    torch.bincount(flat, (w * grad[:, f, None]).reshape(-1), table.shape[0])
+                    for f in range(grad.shape[1])
+                ]
+                g_table = torch.stack(cols, 1).to(grad.dtype)
+            else:
+                g_table = torch.zeros_like(table).index_add_(
+                    0, flat, (w[:, :, None] * grad[:, None, :]).reshape(-1, grad.shape[1])
+                )
+        if ctx.needs_input_grad[2]:
+            feats = table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
+            g_w = torch.bmm(feats, grad[:, :, None])[..., 0]
+        return g_table, None, g_w
 
 
 PRIMES = (1, 2654435761, 805459861)
@@ -167,9 +182,8 @@ class HashEncoding(nn.Module):
             idx = (px ^ py ^ pz) + off
         n, nl = x_N3.shape[0], len(res_L)
         wx, wy, wz = self._corners(torch.stack([1 - frac, frac], -1))
-        weights = (wx * wy * wz).reshape(n * nl, 1, 8)
-        feats = _Gather.apply(self.table, idx.reshape(n * nl, 8))  # (N L, 8, F)
-        return torch.bmm(weights, feats).reshape(n, nl, -1)
+        weights = (wx * wy * wz).reshape(n * nl, 8)
+        return _Interp.apply(self.table, idx.reshape(n * nl, 8), weights).reshape(n, nl, -1)
 
     def forward(self, x_N3: torch.Tensor) -> torch.Tensor:
         parts = []

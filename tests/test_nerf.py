@@ -103,13 +103,16 @@ def test_hash_encoding_matches_a_corner_by_corner_reference():
         enc.table.normal_()
     x = torch.rand(500, 3, dtype=torch.float64)
     x[:3] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [0.5, 1, 0]])  # the cube's faces
+    x.requires_grad_(True)
     weights = torch.randn(500, 12, dtype=torch.float64)
     (enc(x) * weights).sum().backward()
+    x_grad, x.grad = x.grad.clone(), None
     table = enc.table.detach().clone().requires_grad_(True)
     ref = _hash_encoding_reference(table, x, 6, 10, 4, 96)
     (ref * weights).sum().backward()
     assert torch.allclose(enc(x), ref, atol=1e-12)
     assert torch.allclose(enc.table.grad, table.grad, atol=1e-10)
+    assert torch.allclose(x_grad, x.grad, atol=1e-9)  # through the trilinear weights
     assert (table.grad != 0).sum() > 1000  # the gradient reaches many rows
 
 
