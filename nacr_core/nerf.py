@@ -90,39 +90,39 @@ class NerfConfig:
 
 # ----------------------------------------------------------------------------- hash grid
 class _Interp(torch.autograd.Function):
-    """sum_k w[:, k] table[idx[:, k]]: (M, F) from corner indices and weights (M, 8).
+    """(F, M) features: sum_k w[k] table[idx[k]] from corner indices and weights (8, M).
 
-    Own backward: the table's gradient is one weighted bincount a feature on CPU (~2x
-    index_add_ there; index_add_ on CUDA), with no (M, 8, F) intermediate; the weights'
-    gradient (needed only where the points themselves carry gradients, as through the frozen
-    NeRF in Stage 2) re-gathers the corner features."""
+    Corner-major layout: every elementwise op runs along the long point axis (PyTorch's CPU
+    kernels are slow when the innermost axis is a corner or feature axis of 2 or 8). Own
+    backward: the table's gradient is one weighted bincount a feature on CPU (~2x index_add_
+    there; index_add_ on CUDA); the weights' gradient, needed only where the points carry
+    gradients (through the frozen NeRF in Stage 2), re-gathers the corner features."""
 
     @staticmethod
     def forward(ctx, table, idx, w):
-        ctx.save_for_backward(table, idx, w)
-        feats = table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
-        return torch.bmm(w[:, None, :], feats)[:, 0]
+        table_T = table.t().contiguous()
+        ctx.save_for_backward(table_T, idx, w)
+        return torch.stack([(w * _take(row, idx)).sum(0) for row in table_T])
 
     @staticmethod
     def backward(ctx, grad):
-        table, idx, w = ctx.saved_tensors
+        table_T, idx, w = ctx.saved_tensors
         g_table = g_w = None
         if ctx.needs_input_grad[0]:
-            flat = idx.reshape(-1).long()
+            flat, rows = idx.reshape(-1), table_T.shape[1]
             if grad.device.type == "cpu":
-                cols = [
-                    torch.bincount(flat, (w * grad[:, f, None]).reshape(-1), table.shape[0])
-                    for f in range(grad.shape[1])
-                ]
+                cols = [torch.bincount(flat, (w * g).reshape(-1), rows) for g in grad]
                 g_table = torch.stack(cols, 1).to(grad.dtype)
             else:
-                g_table = torch.zeros_like(table).index_add_(
-                    0, flat, (w[:, :, None] * grad[:, None, :]).reshape(-1, grad.shape[1])
-                )
+                g_table = torch.zeros(rows, len(grad), dtype=grad.dtype, device=grad.device)
+                g_table.index_add_(0, flat, (w[..., None] * grad.t()).reshape(-1, len(grad)))
         if ctx.needs_input_grad[2]:
-            feats = table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[1])
-            g_w = torch.bmm(feats, grad[:, :, None])[..., 0]
+            g_w = sum(_take(row, idx) * g for row, g in zip(table_T, grad))
         return g_table, None, g_w
+
+
+def _take(row, idx):
+    return row.index_select(0, idx.reshape(-1)).reshape(idx.shape)  # ~2x row[idx] on CPU
 
 
 PRIMES = (1, 2654435761, 805459861)
@@ -132,8 +132,9 @@ class HashEncoding(nn.Module):
     """Multiresolution hash encoding of points in [0, 1]^3 (Müller et al. 2022).
 
     Indices are formed per axis and combined by broadcasting (2 values per axis instead of 8
-    corners x 3 axes), hashed levels use a power-of-two table and a bit mask: this keeps the
-    integer work small, which dominates a pure-PyTorch CPU implementation.
+    corners x 3 axes), hashed levels use a power-of-two table and a bit mask, and the points
+    are the innermost axis throughout: this keeps the integer work small and vectorised, which
+    dominates a pure-PyTorch CPU implementation.
     """
 
     def __init__(self, levels: int, features: int, log2_table: int, base_res: int, max_res: int):
@@ -158,40 +159,38 @@ class HashEncoding(nn.Module):
         self.table = nn.Parameter(torch.empty(int(sum(sizes)), features).uniform_(-1e-4, 1e-4))
         self.out_dim = levels * features
 
-    @staticmethod
-    def _corners(a):
-        """(N, L, 3, 2) per-axis terms -> (N, L, 8) by broadcasting over the 2x2x2 corners."""
-        return a[:, :, 0, :, None, None], a[:, :, 1, None, :, None], a[:, :, 2, None, None, :]
-
-    def _level_group(self, x_N3, res_L, off_L, dense: bool):
-        res = res_L.to(x_N3.dtype)[None, :, None]
-        scaled = x_N3[:, None, :] * res
+    def _level_group(self, x_3N, res_L, off_L, dense: bool):
+        """(F, L, N) features of the levels res_L at points x (3, N)."""
+        res = res_L.to(x_3N.dtype)[None, :, None]
+        scaled = x_3N[:, None, :] * res  # (3, L, N)
         base = torch.minimum(torch.floor(scaled).clamp_min(0), res - 1)
         frac = scaled - base  # differentiable in x
         b = base.int()
-        off = off_L.int()[None, :, None, None, None]
+        off = off_L.int()[:, None]
         if dense:  # row-major (x, y, z) index: the per-axis terms add
             r1 = (res_L + 1).int()
-            step = torch.stack([r1 * r1, r1, torch.ones_like(r1)], 1)[None]
-            px, py, pz = self._corners(torch.stack([b * step, b * step + step], -1))
-            idx = px + py + (pz + off)
+            step = torch.stack([r1 * r1, r1, torch.ones_like(r1)])[:, :, None]
+            ax = torch.stack([b * step, b * step + step], 1)  # (3 axes, 2 corners, L, N)
+            idx = ax[0][:, None, None] + ax[1][None, :, None] + (ax[2] + off)[None, None]
         else:  # (a p_a ^ b p_b ^ c p_c) & m == ((a (p_a & m)) & m) ^ ...: int32 without overflow
-            p = self.primes
+            p = self.primes[:, None, None]
             h0 = (b * p) & self.mask
-            px, py, pz = self._corners(torch.stack([h0, (h0 + p) & self.mask], -1))
-            idx = (px ^ py ^ pz) + off
-        n, nl = x_N3.shape[0], len(res_L)
-        wx, wy, wz = self._corners(torch.stack([1 - frac, frac], -1))
-        weights = (wx * wy * wz).reshape(n * nl, 8)
-        return _Interp.apply(self.table, idx.reshape(n * nl, 8), weights).reshape(n, nl, -1)
+            ax = torch.stack([h0, (h0 + p) & self.mask], 1)
+            idx = (ax[0][:, None, None] ^ ax[1][None, :, None] ^ ax[2][None, None]) + off
+        wt = torch.stack([1 - frac, frac], 1)
+        w = wt[0][:, None, None] * wt[1][None, :, None] * wt[2][None, None]  # (2, 2, 2, L, N)
+        out = _Interp.apply(self.table, idx.reshape(8, -1), w.reshape(8, -1))
+        return out.reshape(out.shape[0], len(res_L), -1)
 
     def forward(self, x_N3: torch.Tensor) -> torch.Tensor:
+        """(N, levels * features), level-major."""
+        x_3N = x_N3.t().contiguous()
         parts = []
         if len(self.res_d):
-            parts.append(self._level_group(x_N3, self.res_d, self.off_d, True))
+            parts.append(self._level_group(x_3N, self.res_d, self.off_d, True))
         if len(self.res_h):
-            parts.append(self._level_group(x_N3, self.res_h, self.off_h, False))
-        return torch.cat(parts, 1).reshape(x_N3.shape[0], -1)
+            parts.append(self._level_group(x_3N, self.res_h, self.off_h, False))
+        return torch.cat(parts, 1).permute(2, 1, 0).reshape(x_N3.shape[0], -1)
 
 
 def contract(x_N3: torch.Tensor) -> torch.Tensor:
