@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
-from .refine import pnp
+from .refine import features, pnp, ratio_pairs
 
 
 @dataclass(frozen=True)
@@ -35,23 +35,7 @@ class ImageFeatures:
 
 
 def sift(rgb: np.ndarray) -> ImageFeatures:
-    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    kp, desc = cv2.SIFT_create().detectAndCompute(g, None)
-    uv = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) + 0.5
-    return ImageFeatures(uv, desc if desc is not None else np.zeros((0, 128), np.float32))
-
-
-def ratio_matches(a: np.ndarray, b: np.ndarray, ratio: float) -> np.ndarray:
-    """Index pairs (i in a, j in b) passing the ratio test."""
-    if len(a) < 2 or len(b) < 2:
-        return np.zeros((0, 2), int)
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a, b, k=2)
-    good = [
-        (p[0].queryIdx, p[0].trainIdx)
-        for p in pairs
-        if len(p) == 2 and p[0].distance < ratio * p[1].distance
-    ]
-    return np.array(good, int).reshape(-1, 2)
+    return ImageFeatures(*features(rgb))
 
 
 def _projection(K, R_wfc, c):
@@ -96,7 +80,7 @@ def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> Clas
         for j in np.argsort(dist)[1 : config.neighbours + 1]:
             if j < i:
                 continue  # each pair once
-            mt = ratio_matches(feats[i].desc_ND, feats[j].desc_ND, config.ratio)
+            mt = ratio_pairs(feats[i].desc_ND, feats[j].desc_ND, config.ratio)
             if len(mt) < 8:
                 continue
             Pi = _projection(K_N33[i], R_N33[i], centres_N3[i])
@@ -128,7 +112,7 @@ def localize(cmap: ClassicalMap, rgb: np.ndarray, K_33: np.ndarray, config: Clas
     """(R_world_from_cam, centre, inliers, seconds); R and centre are None on failure."""
     t0 = time.time()
     f = sift(rgb)
-    mt = ratio_matches(f.desc_ND, cmap.desc_ND, config.ratio)
+    mt = ratio_pairs(f.desc_ND, cmap.desc_ND, config.ratio)
     if len(mt) < 6:
         return None, None, 0, time.time() - t0
     votes = np.bincount(cmap.image_of_point_N[mt[:, 1]])

@@ -34,6 +34,10 @@ class RefineConfig:
     0.112 deg / 0.23% with; temple_ring 2.95 / 8.3% -> 1.46 / 5.3%; demo unchanged."""
     anchors: int = 2
     """Mapping frames nearest the estimate matched in the first round (0: renders only)."""
+    retrieval: int = 2
+    """Mapping frames with the most SIFT matches to the query, matched as anchors too (0:
+    off): they hold where the estimate is too far off for its nearest frames to see what the
+    query sees (a CRR pose turned around)."""
     joint_anchors: bool = True
     """Solve every render round's PnP jointly with the anchors' 2D-3D matches, so the rounds
     against renders keep the real-to-real matches. Measured on fox at `cpu` (NeRF fitted with
@@ -60,27 +64,35 @@ class Refinement:
 _SIFT = None
 
 
-def _sift():
+def features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints uv (N, 2) (pixel centres at +0.5, OpenCV's at integers) and
+    descriptors (N, 128) of an RGB uint8 image."""
     global _SIFT
     if _SIFT is None:
         _SIFT = cv2.SIFT_create()
-    return _SIFT
+    kp, desc = _SIFT.detectAndCompute(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
+    uv = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) + 0.5
+    return uv, desc if desc is not None else np.zeros((0, 128), np.float32)
+
+
+def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
+    """Index pairs (i in a, j in b) (M, 2) passing Lowe's ratio test."""
+    if len(desc_a) < 2 or len(desc_b) < 2:
+        return np.zeros((0, 2), int)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a, desc_b, k=2)
+    good = [
+        (p[0].queryIdx, p[0].trainIdx)
+        for p in pairs
+        if len(p) == 2 and p[0].distance < ratio * p[1].distance
+    ]
+    return np.array(good, int).reshape(-1, 2)
 
 
 def match(query_rgb: np.ndarray, render_rgb: np.ndarray, ratio: float):
     """(query uv_N2, render uv_N2) of ratio-test SIFT matches."""
-    g1 = cv2.cvtColor(query_rgb, cv2.COLOR_RGB2GRAY)
-    g2 = cv2.cvtColor(render_rgb, cv2.COLOR_RGB2GRAY)
-    k1, d1 = _sift().detectAndCompute(g1, None)
-    k2, d2 = _sift().detectAndCompute(g2, None)
-    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
-    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
-    # OpenCV keypoints use pixel centres at integer coordinates; ours are at +0.5.
-    q = np.array([k1[m.queryIdx].pt for m in good], dtype=np.float64).reshape(-1, 2) + 0.5
-    r = np.array([k2[m.trainIdx].pt for m in good], dtype=np.float64).reshape(-1, 2) + 0.5
-    return q, r
+    (u1, d1), (u2, d2) = features(query_rgb), features(render_rgb)
+    pairs = ratio_pairs(d1, d2, ratio)
+    return u1[pairs[:, 0]], u2[pairs[:, 1]]
 
 
 def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):
@@ -204,14 +216,29 @@ class AnchorBank:
         self.K, self.R, self.c = K_N33, R_N33, centres_N3
         self.scale = geo.scene_scale(centres_N3)
         self._cache: dict[int, Anchor | None] = {}
+        self._descs: list[np.ndarray] | None = None
         self.checks: dict[int, tuple[float, float]] = {}
 
     def trusted(self) -> list[Anchor]:
         return [a for a in self._cache.values() if a is not None]
 
-    def near(self, R_wfc_33, centre_3) -> list[Anchor]:
+    def near(self, R_wfc_33, centre_3, query_rgb=None) -> list[Anchor]:
+        """The trusted anchors among the mapping frames nearest the estimate and (given the
+        query image) those that `retrieve` finds."""
         idx = nearest_frames(R_wfc_33, centre_3, self.R, self.c, self.scale, self.config.anchors)
-        return [a for a in (self.get(int(j)) for j in idx) if a is not None]
+        idx = list(idx) + ([] if query_rgb is None else self.retrieve(query_rgb))
+        idx = list(dict.fromkeys(int(j) for j in idx))  # once each, nearest first
+        return [a for a in (self.get(j) for j in idx) if a is not None]
+
+    def retrieve(self, query_rgb) -> list[int]:
+        """The `config.retrieval` mapping frames with the most ratio-test SIFT matches."""
+        if self.config.retrieval <= 0:
+            return []
+        if self._descs is None:
+            self._descs = [features(self.image(j))[1] for j in range(len(self.R))]
+        desc = features(query_rgb)[1]
+        votes = np.array([len(ratio_pairs(desc, d, self.config.ratio)) for d in self._descs])
+        return [int(j) for j in np.argsort(-votes, kind="stable")[: self.config.retrieval]]
 
     def get(self, j: int) -> Anchor | None:
         if j not in self._cache:

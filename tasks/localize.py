@@ -163,8 +163,9 @@ class RefinePoses(_Queries, _RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
     # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
-    # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors
-    CODE_VERSION = 5
+    # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
+    # 6: retrieved anchors
+    CODE_VERSION = 6
     STAGE = "stage2"
     resources = {}
 
@@ -212,8 +213,9 @@ class RefinePoses(_Queries, _RegressorStage):
                 )
                 continue
             t0 = time.time()  # the anchors' first renders and self-checks count too
-            anchors = bank.near(R, c)
-            ref = refine.refine(model, qs.image(i), qs.K_N33[i], R, c, cfg, anchors=anchors)
+            query = qs.image(i)
+            anchors = bank.near(R, c, query)
+            ref = refine.refine(model, query, qs.K_N33[i], R, c, cfg, anchors=anchors)
             rows.append(
                 dict(
                     frame_id=fid,

@@ -124,6 +124,28 @@ def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
     assert len(bank.trusted()) == len(bank.checks) > 0
 
 
+def test_retrieved_anchors_recover_a_pose_turned_around():
+    cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
+    R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
+    query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
+    # a CRR pose on the far side of the room, looking back: its nearest frames see other walls
+    R0 = geo.rotation_from_axis_angle(np.deg2rad(180) * np.array([0.0, 0.0, 1.0])) @ R
+    c0 = np.array([-c[0], -c[1], c[2]])
+    near = set(refine.nearest_frames(R0, c0, bank.R, bank.c, bank.scale, 2).tolist())
+    true = set(refine.nearest_frames(R, c, bank.R, bank.c, bank.scale, 4).tolist())
+    assert not near & true
+    assert set(bank.retrieve(query)) <= true  # retrieval finds them from the image alone
+    cfg0 = refine.RefineConfig(retrieval=0)
+    without = refine.refine(renderer, query, K, R0, c0, cfg0, anchors=bank.near(R0, c0))
+    assert geo.rotation_error_deg(without.R_world_from_cam_33, R) > 90
+    out = refine.refine(
+        renderer, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0, query)
+    )
+    assert out.refined, out.note
+    assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
+    assert geo.translation_error(out.centre_3, c) < 0.002
+
+
 def test_anchor_self_check_rejects_wrong_depth():
     _, _, _, bank, mapping = anchor_scene(WrongDepth)
     R, c = mapping[3]
