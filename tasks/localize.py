@@ -164,7 +164,7 @@ class RefinePoses(_Queries, _RegressorStage):
 
     # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
     # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
-    # 6: retrieved anchors
+    # 6: retrieved anchors, SIFT contrast threshold 0.02
     CODE_VERSION = 6
     STAGE = "stage2"
     resources = {}

@@ -169,3 +169,16 @@ def test_lift_closed_form_and_depth_edges():
     np.testing.assert_allclose(X, want, atol=1e-12)
     off = refine.RefineConfig(max_depth_step=0.0)  # edges kept: the pixels beside the edge
     assert refine.lift(uv, depth, acc, K, R, c, off)[0].tolist() == [True, True, True, True, False]
+
+
+def test_lower_sift_contrast_threshold_finds_more_keypoints_on_a_faint_image():
+    cfg = demo.DemoConfig(width=192, height=144)
+    K = demo.intrinsics(cfg)
+    R, c = demo.trajectory(np.random.default_rng(2), 4, phase=0.0, radius=0.6, height=1.3)[0]
+    rgb = demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0]
+    faint = ((0.3 + 0.4 * rgb) * 255).round().astype(np.uint8)  # 40% of the contrast
+    default, low = refine.features(faint, 0.04)[0], refine.features(faint, 0.02)[0]
+    assert len(low) > 1.5 * len(default) > 10
+    # the stronger keypoints are found either way: every default one is among the low ones
+    d = np.linalg.norm(default[:, None] - low[None], axis=-1).min(1)
+    assert np.mean(d < 1e-3) > 0.95
