@@ -109,16 +109,22 @@ class _Interp(torch.autograd.Function):
         table_T, idx, w = ctx.saved_tensors
         g_table = g_w = None
         if ctx.needs_input_grad[0]:
-            flat, rows = idx.reshape(-1), table_T.shape[1]
-            if grad.device.type == "cpu":
-                cols = [torch.bincount(flat, (w * g).reshape(-1), rows) for g in grad]
-                g_table = torch.stack(cols, 1).to(grad.dtype)
-            else:
-                g_table = torch.zeros(rows, len(grad), dtype=grad.dtype, device=grad.device)
-                g_table.index_add_(0, flat, (w[..., None] * grad.t()).reshape(-1, len(grad)))
+            cpu = grad.device.type == "cpu"
+            g_table = _table_grad(idx, w, grad, table_T.shape[1], bincount=cpu)
         if ctx.needs_input_grad[2]:
             g_w = sum(_take(row, idx) * g for row, g in zip(table_T, grad))
         return g_table, None, g_w
+
+
+def _table_grad(idx, w, grad, rows: int, bincount: bool):
+    """(rows, F) gradient of the table: grad (F, M) spread over the corners idx (8, M) with
+    weights w (8, M), by one weighted bincount a feature (fast on CPU) or index_add_."""
+    flat = idx.reshape(-1)
+    if bincount:
+        cols = [torch.bincount(flat, (w * g).reshape(-1), rows) for g in grad]
+        return torch.stack(cols, 1).to(grad.dtype)
+    out = torch.zeros(rows, len(grad), dtype=grad.dtype, device=grad.device)
+    return out.index_add_(0, flat, (w[..., None] * grad.t()).reshape(-1, len(grad)))
 
 
 def _take(row, idx):

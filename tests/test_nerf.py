@@ -116,6 +116,21 @@ def test_hash_encoding_matches_a_corner_by_corner_reference():
     assert (table.grad != 0).sum() > 1000  # the gradient reaches many rows
 
 
+def test_table_gradient_bincount_and_index_add_agree():
+    """The CPU (bincount) and CUDA (index_add_) routes of the table gradient, both on CPU."""
+    g = torch.Generator().manual_seed(0)
+    idx = torch.randint(0, 50, (8, 300), generator=g, dtype=torch.int32)
+    w = torch.rand(8, 300, generator=g, dtype=torch.float64)
+    grad = torch.randn(2, 300, generator=g, dtype=torch.float64)
+    expect = torch.zeros(50, 2, dtype=torch.float64)
+    for k in range(8):  # one corner at a time, one point at a time
+        for m in range(300):
+            expect[idx[k, m]] += w[k, m] * grad[:, m]
+    for bincount in (True, False):
+        got = nerf._table_grad(idx, w, grad, 50, bincount)
+        assert got.dtype == torch.float64 and torch.allclose(got, expect, atol=1e-12)
+
+
 def test_field_colour_is_the_mlp_of_features_direction_and_appearance():
     torch.manual_seed(0)
     model = nerf.SceneNerf(dataclasses.replace(SPHERE_NERF, log2_table_size=10), 3).double()
