@@ -331,3 +331,23 @@ def refine(
         rgb, depth, acc = out
     note = None if refined else note
     return Refinement(R, c, refined, inliers, n_matches, time.time() - t0, note)
+
+
+def refine_query(
+    nerf, bank: AnchorBank, query_rgb, K_33, R_wfc_33, centre_3, config, appearance=None
+):
+    """`refine` of one query with the bank's anchors for it. Without an estimate (R None: CRR
+    failed) it starts from the mapping frame that retrieval puts first. Returns (Refinement,
+    that frame's index or None); (None, None) when there is no estimate and nothing to
+    retrieve. From a retrieved start only a refined pose is a pose: the caller must not report
+    the start frame's own pose as the query's."""
+    start = None
+    if R_wfc_33 is None:
+        found = bank.retrieve(query_rgb)
+        if not found:
+            return None, None
+        start = found[0]
+        R_wfc_33, centre_3 = bank.R[start], bank.c[start]
+    anchors = bank.near(R_wfc_33, centre_3, query_rgb)
+    ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors)
+    return ref, start

@@ -164,7 +164,8 @@ class RefinePoses(_Queries, _RegressorStage):
 
     # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
     # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
-    # 6: retrieved anchors, SIFT contrast threshold 0.02
+    # 6: retrieved anchors, SIFT contrast threshold 0.02, a failed CRR pose starts from the
+    # retrieved mapping frame
     CODE_VERSION = 6
     STAGE = "stage2"
     resources = {}
@@ -197,36 +198,32 @@ class RefinePoses(_Queries, _RegressorStage):
         )
         rows = []
         for i in queries:
-            fid = qs.frame_ids[i]
-            status, R, c, row = crr[fid]
-            if R is None:
-                rows.append(
-                    dict(
-                        frame_id=fid,
-                        status="failed",
-                        inliers=0,
-                        matches=None,
-                        mean_confidence=row["mean_confidence"],
-                        seconds=0.0,
-                        note=f"no CRR pose to refine ({row['note']})",
-                    )
-                )
-                continue
+            fid, query = qs.frame_ids[i], qs.image(i)
+            _, R, c, row = crr[fid]
             t0 = time.time()  # the anchors' first renders and self-checks count too
-            query = qs.image(i)
-            anchors = bank.near(R, c, query)
-            ref = refine.refine(model, query, qs.K_N33[i], R, c, cfg, anchors=anchors)
+            base = dict(frame_id=fid, mean_confidence=row["mean_confidence"])
+            ref, start = refine.refine_query(model, bank, query, qs.K_N33[i], R, c, cfg)
+            start = None if start is None else fs.frame_ids[train[start]]
+            seconds = time.time() - t0 + row["seconds"]
+            if ref is None or (start and not ref.refined):
+                note = f"no CRR pose to refine ({row['note']})"
+                if ref is not None:
+                    note += f"; NPR from mapping frame {start}: {ref.note}"
+                failed = dict(status="failed", inliers=0, matches=None, seconds=seconds)
+                rows.append(dict(**base, **failed, note=note))
+                continue
             rows.append(
                 dict(
-                    frame_id=fid,
+                    **base,
                     R=ref.R_world_from_cam_33,
                     c=ref.centre_3,
                     status="refined" if ref.refined else "kept_unrefined",
                     inliers=ref.inliers,
                     matches=ref.matches,
-                    mean_confidence=row["mean_confidence"],
-                    seconds=time.time() - t0 + row["seconds"],
-                    note=ref.note,
+                    seconds=seconds,
+                    note=f"no CRR pose ({row['note']}); NPR from mapping frame {start}"
+                    if start
+                    else ref.note,
                 )
             )
         dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")

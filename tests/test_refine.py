@@ -146,6 +146,21 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
     assert geo.translation_error(out.centre_3, c) < 0.002
 
 
+def test_a_query_without_an_estimate_is_refined_from_retrieval():
+    cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
+    R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[9]
+    query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
+    ref, start = refine.refine_query(renderer, bank, query, K, None, None, refine.RefineConfig())
+    assert start in refine.nearest_frames(R, c, bank.R, bank.c, bank.scale, 4)
+    assert ref.refined, ref.note
+    assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.1
+    assert geo.translation_error(ref.centre_3, c) < 0.002
+    # with retrieval off there is nothing to start from
+    off = refine.RefineConfig(retrieval=0)
+    bank.config = off
+    assert refine.refine_query(renderer, bank, query, K, None, None, off) == (None, None)
+
+
 def test_anchor_self_check_rejects_wrong_depth():
     _, _, _, bank, mapping = anchor_scene(WrongDepth)
     R, c = mapping[3]
