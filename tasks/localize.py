@@ -164,9 +164,9 @@ class RefinePoses(_Queries, _RegressorStage):
 
     # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
     # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
-    # 6: retrieved anchors, SIFT contrast threshold 0.02, a failed CRR pose starts from the
-    # retrieved mapping frame
-    CODE_VERSION = 6
+    # 6: retrieved anchors, SIFT contrast threshold 0.02; 7: a failed CRR pose starts from
+    # the retrieved mapping frame
+    CODE_VERSION = 7
     STAGE = "stage2"
     resources = {}
 
