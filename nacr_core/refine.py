@@ -227,12 +227,11 @@ class AnchorBank:
     def trusted(self) -> list[Anchor]:
         return [a for a in self._cache.values() if a is not None]
 
-    def near(self, R_wfc_33, centre_3, query_rgb=None) -> list[Anchor]:
-        """The trusted anchors among the mapping frames nearest the estimate and (given the
-        query image) those that `retrieve` finds."""
+    def near(self, R_wfc_33, centre_3, retrieved=()) -> list[Anchor]:
+        """The trusted anchors among the mapping frames nearest the estimate and the frames
+        `retrieved` (indices from `retrieve`)."""
         idx = nearest_frames(R_wfc_33, centre_3, self.R, self.c, self.scale, self.config.anchors)
-        idx = list(idx) + ([] if query_rgb is None else self.retrieve(query_rgb))
-        idx = list(dict.fromkeys(int(j) for j in idx))  # once each, nearest first
+        idx = list(dict.fromkeys(int(j) for j in [*idx, *retrieved]))  # once each, nearest first
         return [a for a in (self.get(j) for j in idx) if a is not None]
 
     def retrieve(self, query_rgb) -> list[int]:
@@ -341,13 +340,12 @@ def refine_query(
     that frame's index or None); (None, None) when there is no estimate and nothing to
     retrieve. From a retrieved start only a refined pose is a pose: the caller must not report
     the start frame's own pose as the query's."""
-    start = None
+    start, found = None, bank.retrieve(query_rgb)
     if R_wfc_33 is None:
-        found = bank.retrieve(query_rgb)
         if not found:
             return None, None
         start = found[0]
         R_wfc_33, centre_3 = bank.R[start], bank.c[start]
-    anchors = bank.near(R_wfc_33, centre_3, query_rgb)
+    anchors = bank.near(R_wfc_33, centre_3, found)
     ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors)
     return ref, start

@@ -139,7 +139,13 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
     without = refine.refine(renderer, query, K, R0, c0, cfg0, anchors=bank.near(R0, c0))
     assert geo.rotation_error_deg(without.R_world_from_cam_33, R) > 90
     out = refine.refine(
-        renderer, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0, query)
+        renderer,
+        query,
+        K,
+        R0,
+        c0,
+        refine.RefineConfig(),
+        anchors=bank.near(R0, c0, bank.retrieve(query)),
     )
     assert out.refined, out.note
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
