@@ -124,7 +124,8 @@ def run_ablation(scene: str, preset: str, out: Path, params: dict) -> dict:
 
 
 def run_classical(scene: str, preset: str, out: Path) -> dict:
-    """The classical peer on the same ingested images and split."""
+    """The classical peer on the same ingested images (at the NeRF resolution, as NPR sees
+    them) and split."""
     from nacr_core import classical, metrics
     from nacr_core import geometry as geo
     from tasks.common import frames
@@ -134,13 +135,15 @@ def run_classical(scene: str, preset: str, out: Path) -> dict:
     train, test = fs.select("train"), fs.select("test")
     cfg = classical.ClassicalConfig()
     t0 = time.time()
+    views = [fs.nerf_view(i) for i in train]
     cmap = classical.build_map(
-        [fs.image(i) for i in train], fs.K_N33[train], fs.R_N33[train], fs.centres_N3[train], cfg
-    )
+        [rgb for rgb, _ in views], np.stack([K for _, K in views]), fs.R_N33[train],
+        fs.centres_N3[train], cfg,
+    )  # fmt: skip
     map_s = time.time() - t0
     Rs, cs, secs = [], [], []
     for i in test:
-        R, c, _, s = classical.localize(cmap, fs.image(i), fs.K_N33[i], cfg)
+        R, c, _, s = classical.localize(cmap, *fs.nerf_view(i), cfg)
         Rs.append(R)
         cs.append(c)
         secs.append(s)

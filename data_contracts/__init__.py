@@ -57,6 +57,8 @@ FRAMES = Contract(
             pa.field("frame_id", pa.string(), nullable=False),
             pa.field("split", pa.string(), nullable=False),
             pa.field("image_path", pa.string(), nullable=False),
+            # The image at the NeRF resolution (ingest's nerf_long_side); null: image_path.
+            pa.field("nerf_image_path", pa.string(), nullable=True),
             pa.field("width", pa.int32(), nullable=False),
             pa.field("height", pa.int32(), nullable=False),
             *_f64("fx", "fy", "cx", "cy"),
@@ -78,6 +80,8 @@ QUERIES = Contract(
         [
             pa.field("frame_id", pa.string(), nullable=False),
             pa.field("image_path", pa.string(), nullable=False),
+            # The image at the NeRF resolution (ingest's nerf_long_side); null: image_path.
+            pa.field("nerf_image_path", pa.string(), nullable=True),
             pa.field("width", pa.int32(), nullable=False),
             pa.field("height", pa.int32(), nullable=False),
             *_f64("fx", "fy", "cx", "cy"),

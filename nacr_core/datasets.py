@@ -66,6 +66,11 @@ class Scene:
 class IngestConfig:
     long_side: int = 224
     """Working resolution: the longer image side after resizing, in pixels."""
+    nerf_long_side: int = 0
+    """The longer side of a second copy of each image, for the NeRF and NPR (0, or not above
+    the working resolution: none; never above the source image). NPR's accuracy is bounded by
+    the pixels it matches: at `cpu` on fox, NPR from the same CRR poses went from 0.100 deg /
+    0.31% of scale with 192 px images to 0.056 deg / 0.15% with 384 px ones."""
     query_every: int = 8
     """Without a dataset split, frame i (file order) is a query when i % query_every == 0."""
 
@@ -412,6 +417,7 @@ def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
             "frame_id",
             "split",
             "image_path",
+            "nerf_image_path",
             "width",
             "height",
             "fx",
@@ -447,13 +453,23 @@ def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
 
 
 def _write_image(f: Frame, i: int, img_dir: Path, config: IngestConfig, cols: dict) -> None:
-    """Frame i's working image as images/<i>.png and its id, path, size and intrinsics."""
+    """Frame i's working image as images/<i>.png (and its NeRF-resolution copy as
+    nerf_images/<i>.png, see `IngestConfig.nerf_long_side`) and its id, paths, size and
+    intrinsics."""
     small, K = working_image(f, config.long_side)
     name = f"{i:05d}.png"
     cv2.imwrite(str(img_dir / name), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
+    nerf_path = None
+    side = min(config.nerf_long_side, max(f.width, f.height))
+    if side > max(small.shape[:2]):
+        (img_dir.parent / "nerf_images").mkdir(exist_ok=True)
+        nerf_path = f"nerf_images/{name}"
+        big = working_image(f, side)[0]
+        cv2.imwrite(str(img_dir.parent / nerf_path), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
     for k, v in (
         ("frame_id", f.frame_id),
         ("image_path", f"images/{name}"),
+        ("nerf_image_path", nerf_path),
         ("width", small.shape[1]),
         ("height", small.shape[0]),
         ("fx", K[0, 0]),
@@ -517,10 +533,13 @@ def read_query_folder(d: Path) -> list[Frame]:
 
 
 def ingest_queries(frames: list[Frame], out_dir: Path, config: IngestConfig) -> dict:
-    """Write the query images at the working resolution and the queries table columns."""
+    """Write the query images at the working (and NeRF) resolution and the queries table
+    columns."""
     img_dir = out_dir / "images"
     img_dir.mkdir(parents=True)
-    cols: dict[str, list] = {k: [] for k in ("frame_id", "image_path", "width", "height")}
+    cols: dict[str, list] = {
+        k: [] for k in ("frame_id", "image_path", "nerf_image_path", "width", "height")
+    }
     cols.update({k: [] for k in ("fx", "fy", "cx", "cy")})
     for i, f in enumerate(frames):
         _write_image(f, i, img_dir, config, cols)
@@ -541,6 +560,7 @@ class FrameSet:
     centres_N3: np.ndarray
     sizes_N2: np.ndarray
     appearance_ids: np.ndarray
+    nerf_image_paths: list[Path | None]
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -549,10 +569,24 @@ class FrameSet:
         return [i for i, s in enumerate(self.splits) if s == split]
 
     def image(self, i: int) -> np.ndarray:
-        bgr = cv2.imread(str(self.image_paths[i]), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise SceneError(f"{self.image_paths[i]}: image cannot be decoded")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return _read_rgb(self.image_paths[i])
+
+    def nerf_view(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame i at the NeRF resolution and its intrinsics there (the working image and K
+        where ingest wrote no second copy). Resizing maps image edge to edge, so K scales by
+        the size ratio exactly."""
+        if self.nerf_image_paths[i] is None:
+            return self.image(i), self.K_N33[i]
+        rgb = _read_rgb(self.nerf_image_paths[i])
+        (w, h), (h2, w2) = self.sizes_N2[i], rgb.shape[:2]
+        return rgb, np.diag([w2 / w, h2 / h, 1.0]) @ self.K_N33[i]
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SceneError(f"{path}: image cannot be decoded")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def frame_set(table, root: Path) -> FrameSet:
@@ -571,6 +605,7 @@ def frame_set(table, root: Path) -> FrameSet:
     else:
         R, c = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
         splits, app = np.array(["query"] * n, dtype=object), [-1] * n
+    nerf_paths = table.column("nerf_image_path").to_pylist()
     return FrameSet(
         Path(root),
         table.column("frame_id").to_pylist(),
@@ -581,6 +616,7 @@ def frame_set(table, root: Path) -> FrameSet:
         c,
         np.stack([col("width"), col("height")], 1),
         np.array(app),
+        [None if p is None else Path(root) / p for p in nerf_paths],
     )
 
 
@@ -604,6 +640,7 @@ def frames_columns(
         "frame_id": list(frame_ids),
         "split": list(splits),
         "image_path": list(image_paths),
+        "nerf_image_path": [None] * n,
         "width": [int(s[0]) for s in sizes_N2],
         "height": [int(s[1]) for s in sizes_N2],
         "fx": K[:, 0, 0],

@@ -10,7 +10,8 @@ from dataclasses import fields
 
 PRESETS: dict[str, dict[str, dict]] = {
     "cpu": {
-        "ingest": {"long_side": 192},
+        # the regressor sees 192 px images; the NeRF and NPR 384 px ones (see nerf_long_side)
+        "ingest": {"long_side": 192, "nerf_long_side": 384},
         "demo": {"width": 192, "height": 144},
         "nerf": {"steps": 2500, "rays_per_batch": 1024, "depth_rays": 128},
         "novel_views": {"synthetic_proportion": 0.5},

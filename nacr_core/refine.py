@@ -214,11 +214,11 @@ class AnchorBank:
     known pose, rendered once when first needed and self-checked: the anchor must recover the
     known pose of its nearest other mapping frame (rotation and relative translation within
     the config's bounds). A NeRF whose depth is wrong there recovers the wrong pose, and the
-    anchor is not used."""
+    anchor is not used. `view(j)`: mapping frame j's RGB image and intrinsics."""
 
-    def __init__(self, nerf, image, K_N33, R_N33, centres_N3, config: RefineConfig, log=None):
-        self.nerf, self.image, self.config, self.log = nerf, image, config, log
-        self.K, self.R, self.c = K_N33, R_N33, centres_N3
+    def __init__(self, nerf, view, R_N33, centres_N3, config: RefineConfig, log=None):
+        self.nerf, self.view, self.config, self.log = nerf, view, config, log
+        self.R, self.c = R_N33, centres_N3
         self.scale = geo.scene_scale(centres_N3)
         self._cache: dict[int, Anchor | None] = {}
         self._descs: list[np.ndarray] | None = None
@@ -240,22 +240,21 @@ class AnchorBank:
             return []
         if self._descs is None:
             contrast = self.config.sift_contrast
-            self._descs = [features(self.image(j), contrast)[1] for j in range(len(self.R))]
+            self._descs = [features(self.view(j)[0], contrast)[1] for j in range(len(self.R))]
         desc = features(query_rgb, self.config.sift_contrast)[1]
         votes = np.array([len(ratio_pairs(desc, d, self.config.ratio)) for d in self._descs])
         return [int(j) for j in np.argsort(-votes, kind="stable")[: self.config.retrieval]]
 
     def get(self, j: int) -> Anchor | None:
         if j not in self._cache:
-            img = self.image(j)
+            img, K = self.view(j)
             h, w = img.shape[:2]
-            _, depth, acc = self.nerf.render_image(self.K[j], self.R[j], self.c[j], w, h)
-            a = Anchor(img, depth, acc, self.K[j], self.R[j], self.c[j])
+            _, depth, acc = self.nerf.render_image(K, self.R[j], self.c[j], w, h)
+            a = Anchor(img, depth, acc, K, self.R[j], self.c[j])
             k = int(nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 2)[1])
             R, c, _, _, _ = _lift_and_solve(
-                self.image(k), self.K[k], img, depth, acc, self.K[j], self.R[j], self.c[j],
-                self.config,
-            )  # fmt: skip
+                *self.view(k), img, depth, acc, K, self.R[j], self.c[j], self.config
+            )
             rot = np.inf if R is None else geo.rotation_error_deg(R, self.R[k])
             tr = np.inf if R is None else geo.translation_error(c, self.c[k]) / self.scale
             ok = rot <= self.config.anchor_max_rot_deg and tr <= self.config.anchor_max_trans_rel

@@ -14,7 +14,7 @@ from .base import ArtifactTask, settings
 
 
 class IngestScene(ArtifactTask):
-    CODE_VERSION = 1
+    CODE_VERSION = 2  # 2: images at the NeRF resolution too
 
     def requires(self):
         return None
@@ -49,7 +49,7 @@ class IngestQueries(ArtifactTask):
     `datasets.read_query_folder`) at the scene's working resolution -> queries.parquet +
     images. The folder's content keys the version; its path does not."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2  # 2: images at the NeRF resolution too
     queries = luigi.Parameter(description="folder of new query images")
 
     def significant_params(self) -> dict:

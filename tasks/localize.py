@@ -189,8 +189,7 @@ class RefinePoses(_Queries, _RegressorStage):
         cfg, train = self.config(), fs.select("train")
         bank = refine.AnchorBank(
             model,
-            lambda j: fs.image(train[j]),
-            fs.K_N33[train],
+            lambda j: fs.nerf_view(train[j]),
             fs.R_N33[train],
             fs.centres_N3[train],
             cfg,
@@ -198,11 +197,11 @@ class RefinePoses(_Queries, _RegressorStage):
         )
         rows = []
         for i in queries:
-            fid, query = qs.frame_ids[i], qs.image(i)
+            fid, (query, K) = qs.frame_ids[i], qs.nerf_view(i)
             _, R, c, row = crr[fid]
             t0 = time.time()  # the anchors' first renders and self-checks count too
             base = dict(frame_id=fid, mean_confidence=row["mean_confidence"])
-            ref, start = refine.refine_query(model, bank, query, qs.K_N33[i], R, c, cfg)
+            ref, start = refine.refine_query(model, bank, query, K, R, c, cfg)
             start = None if start is None else fs.frame_ids[train[start]]
             seconds = time.time() - t0 + row["seconds"]
             if ref is None or (start and not ref.refined):

@@ -19,9 +19,11 @@ from .ingest import IngestScene
 
 
 def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
+    """Frames `idx` at the NeRF resolution (`FrameSet.nerf_view`)."""
+    views = [fs.nerf_view(i) for i in idx]
     return nerf.TrainingViews(
-        [fs.image(i) for i in idx],
-        [fs.K_N33[i] for i in idx],
+        [rgb for rgb, _ in views],
+        [K for _, K in views],
         [fs.R_N33[i] for i in idx],
         [fs.centres_N3[i] for i in idx],
         [int(fs.appearance_ids[i]) for i in idx],
@@ -45,7 +47,7 @@ class FitNerf(ArtifactTask):
         # scene content for the normalisation: SIFT points triangulated from the known poses
         # and for sparse depth supervision
         cmap = classical.build_map(
-            views.images, fs.K_N33[train], fs.R_N33[train], fs.centres_N3[train],
+            views.images, np.stack(views.K), fs.R_N33[train], fs.centres_N3[train],
             classical.ClassicalConfig(),
         )  # fmt: skip
         content = cmap.points_N3
@@ -65,10 +67,10 @@ class FitNerf(ArtifactTask):
         write_log(rows, out_dir / "train_log.parquet")
         psnrs = []
         for i in test:
-            rgb, _, _ = model.render_image(
-                fs.K_N33[i], fs.R_N33[i], fs.centres_N3[i], *fs.sizes_N2[i]
-            )
-            psnrs.append(nerf.psnr(rgb, fs.image(i) / 255.0))
+            real, K = fs.nerf_view(i)
+            h, w = real.shape[:2]
+            rgb, _, _ = model.render_image(K, fs.R_N33[i], fs.centres_N3[i], w, h)
+            psnrs.append(nerf.psnr(rgb, real / 255.0))
         return {
             "heldout_psnr": float(np.mean(psnrs)) if psnrs else None,
             "train_psnr": last(rows, "train_psnr"),

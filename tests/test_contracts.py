@@ -11,6 +11,7 @@ def frames_columns(n=3):
         "frame_id": [f"f{i}" for i in range(n)],
         "split": ["train"] * n,
         "image_path": [f"images/{i}.png" for i in range(n)],
+        "nerf_image_path": [None] * n,
         "width": [64] * n,
         "height": [48] * n,
         "fx": [50.0] * n,

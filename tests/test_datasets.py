@@ -341,6 +341,29 @@ def test_query_folder_reads_cameras_and_ingests_at_the_working_size(tmp_path):
     assert fs.image(0).shape == (30, 40, 3) and list(fs.splits) == ["query", "query"]
     # half the size: every intrinsic halves (pixel centres at +0.5)
     np.testing.assert_allclose(fs.K_N33[0], geo.intrinsics_matrix(35, 35.5, 20, 15))
+    assert fs.nerf_view(0)[0].shape == (30, 40, 3)  # no NeRF copy: the working image
+    np.testing.assert_array_equal(fs.nerf_view(0)[1], fs.K_N33[0])
+
+
+@pytest.mark.parametrize("nerf_side,size", [(60, (45, 60)), (500, (60, 80))])
+def test_nerf_resolution_copy_has_its_own_intrinsics(tmp_path, nerf_side, size):
+    """The NeRF-resolution copy: the source resized to nerf_long_side (never above the source
+    size), with intrinsics that project a point where the source's do, scaled."""
+    d = _query_folder(tmp_path / "q", "* 70 71 40 30\n", names=("a.png",))
+    qs = datasets.read_query_folder(d)
+    out = tmp_path / "art"
+    cfg = datasets.IngestConfig(long_side=40, nerf_long_side=nerf_side)
+    cols = datasets.ingest_queries(qs, out, cfg)
+    dc.write_table(cols, dc.QUERIES, out / "queries.parquet")
+    fs = datasets.frame_set(dc.read_table(out / "queries.parquet", dc.QUERIES), out)
+    rgb, K = fs.nerf_view(0)
+    assert rgb.shape[:2] == size
+    s = size[1] / 80  # scale from the 80 x 60 source
+    np.testing.assert_allclose(K, geo.intrinsics_matrix(70 * s, 71 * s, 40 * s, 30 * s))
+    src = cv2.cvtColor(cv2.imread(str(d / "a.png")), cv2.COLOR_BGR2RGB)
+    want = cv2.resize(src, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(rgb, want)
+    assert fs.image(0).shape == (30, 40, 3)  # the working image is unchanged
 
 
 @pytest.mark.parametrize(

@@ -96,8 +96,7 @@ def anchor_scene(renderer_cls):
     ]
     bank = refine.AnchorBank(
         renderer,
-        lambda j: imgs[j],
-        np.array([K] * len(mapping)),
+        lambda j: (imgs[j], K),
         np.array([R for R, _ in mapping]),
         np.array([c for _, c in mapping]),
         refine.RefineConfig(),
