@@ -364,6 +364,11 @@ def test_nerf_resolution_copy_has_its_own_intrinsics(tmp_path, nerf_side, size):
     want = cv2.resize(src, (size[1], size[0]), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(rgb, want)
     assert fs.image(0).shape == (30, 40, 3)  # the working image is unchanged
+    from tasks.nerf import training_views  # what FitNerf fits: the NeRF-resolution copy
+
+    views = training_views(fs, [0])
+    np.testing.assert_array_equal(views.images[0], rgb)
+    np.testing.assert_array_equal(views.K[0], K)
 
 
 @pytest.mark.parametrize(
