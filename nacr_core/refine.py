@@ -130,6 +130,14 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
     return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
 
 
+def support(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float) -> int:
+    """How many 2D-3D matches the pose reprojects within max_error_px (points in front)."""
+    Xc = (X_N3 - centre_3) @ R_wfc_33  # camera coordinates (R_cam_from_world = R_wfc.T)
+    z = Xc[:, 2]
+    uv = (Xc @ K_33.T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
+    return int(((z > 0) & (np.linalg.norm(uv - uv_N2, axis=1) <= max_error_px)).sum())
+
+
 def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
     """World points of a view's keypoints from its depth map: (kept mask (N,), points (M, 3)).
     A keypoint is kept where its depth is finite and positive, the opacity reaches
@@ -275,13 +283,17 @@ def refine(
     appearance=None,
     anchors: list[Anchor] = (),
 ) -> Refinement:
-    """Render-match-PnP rounds from the estimate. A pose replaces the current one only when
-    it renders closer to the query (NCC); otherwise refinement stops.
+    """Render-match-PnP rounds from the estimate. A round's pose replaces the current one
+    only when it renders closer to the query (NCC); otherwise refinement stops.
 
     With `anchors` (mapping frames near the estimate), the first round also solves PnP
     against each anchor's real image lifted by its rendered depth: real-to-real matches
     survive estimates too far off for the render at the estimate to match, and the rounds
-    that follow refine that pose against renders."""
+    that follow refine that pose against renders. The anchor pose with the most inliers
+    replaces the estimate when it explains more of its matches than the estimate does
+    (`support`): a geometric test, since a weak NeRF's render can correlate better with the
+    query at a wrong pose than at the true one (temple_ring at `cpu`: NCC 0.20 at a CRR pose
+    3 deg off, -0.004 at the true pose)."""
     t0 = time.time()
     h, w = query_rgb.shape[:2]
     R, c, inliers = R_wfc_33, centre_3, 0
@@ -296,16 +308,15 @@ def refine(
         n_matches = max(n_matches, n)
         Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config) if not why else (None,) * 4
         if Ra is not None:
-            cands.append((inl, Ra, ca))
+            cands.append((inl, Ra, ca, q_uv, X))
             if config.joint_anchors:  # world points of an anchor that solved: kept for later
                 fixed = (np.concatenate([fixed[0], q_uv]), np.concatenate([fixed[1], X]))
     if cands:
-        inl, Ra, ca = max(cands, key=lambda t: t[0])
-        out = nerf.render_image(K_33, Ra, ca, w, h, appearance)
-        s = photometric_score(query_rgb, out[0])
-        if s > score:
-            R, c, inliers, score, refined = Ra, ca, inl, s, True
-            rgb, depth, acc = out
+        inl, Ra, ca, q_uv, X = max(cands, key=lambda t: t[0])
+        if inl > support(q_uv, X, K_33, R, c, config.max_error_px):
+            rgb, depth, acc = nerf.render_image(K_33, Ra, ca, w, h, appearance)
+            R, c, inliers, refined = Ra, ca, inl, True
+            score = photometric_score(query_rgb, rgb)
         else:
             fixed = (np.zeros((0, 2)), np.zeros((0, 3)))
     for _ in range(config.iterations):

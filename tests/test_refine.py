@@ -84,6 +84,14 @@ class WrongDepth(demo.AnalyticRenderer):
         return rgb, depth * 1.15, acc
 
 
+class FlatColour(demo.AnalyticRenderer):
+    """Exact depth, uninformative colour: a NeRF whose renders do not look like the scene."""
+
+    def render_image(self, *args, **kwargs):
+        rgb, depth, acc = super().render_image(*args, **kwargs)
+        return np.full_like(rgb, 0.5), depth, acc
+
+
 def anchor_scene(renderer_cls):
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
@@ -164,6 +172,48 @@ def test_a_query_without_an_estimate_is_refined_from_retrieval():
     off = refine.RefineConfig(retrieval=0)
     bank.config = off
     assert refine.refine_query(renderer, bank, query, K, None, None, off) == (None, None)
+
+
+def test_anchor_pose_is_taken_on_geometry_when_renders_do_not_resemble_the_query():
+    """The anchors' real-to-real matches replace a pose 3 deg / 5 cm off even where the
+    renders cannot tell poses apart (a photometric test would keep the estimate)."""
+    cfg, K, _, _, mapping = anchor_scene(demo.AnalyticRenderer)
+    flat = FlatColour(cfg.seed)
+    imgs = [
+        (demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0] * 255)
+        .round()
+        .astype(np.uint8)
+        for R, c in mapping
+    ]
+    Rs, cs = np.array([R for R, _ in mapping]), np.array([c for _, c in mapping])
+    bank = refine.AnchorBank(flat, lambda j: (imgs[j], K), Rs, cs, refine.RefineConfig())
+    R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
+    query = (demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0] * 255).round()
+    query = query.astype(np.uint8)
+    R0 = R @ geo.rotation_from_axis_angle(np.deg2rad(3) * np.array([0.6, 0.8, 0.0]))
+    c0 = c + np.array([0.03, -0.04, 0.0])
+    for pose in ((R0, c0), (R, c)):  # NCC cannot prefer the true pose: 0 at every pose
+        assert refine.photometric_score(query, flat.render_image(K, *pose, 192, 144)[0]) == 0
+    out = refine.refine(flat, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0))
+    assert out.refined
+    # the anchors' PnP alone (no render round can match a flat render), SIFT at 192 px
+    assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.6
+    assert geo.translation_error(out.centre_3, c) < 0.01
+
+
+def test_support_counts_the_matches_a_pose_reprojects():
+    K = geo.intrinsics_matrix(100.0, 100.0, 50.0, 40.0)
+    R = geo.rotation_from_axis_angle(np.array([0.05, -0.1, 0.02]))
+    c = np.array([0.1, 0.2, -1.0])
+    rng = np.random.default_rng(0)
+    uv = rng.uniform([0, 0], [100, 80], (10, 2))
+    X = c + (geo.cam_directions(uv, K) @ R.T) * rng.uniform(1, 3, (10, 1))
+    uv_obs = uv.copy()
+    uv_obs[:3] += [5.0, 0.0]  # three matches 5 px off
+    assert refine.support(uv_obs, X, K, R, c, 4.0) == 7
+    assert refine.support(uv_obs, X, K, R, c, 6.0) == 10
+    behind = 2 * c - X  # the same points mirrored behind the camera centre
+    assert refine.support(uv_obs, behind, K, R, c, 1e9) == 0
 
 
 def test_anchor_self_check_rejects_wrong_depth():
