@@ -129,17 +129,17 @@ def run_classical(scene: str, preset: str, out: Path) -> dict:
     from nacr_core import classical, metrics
     from nacr_core import geometry as geo
     from tasks.common import frames
+    from tasks.nerf import training_views
 
     art = out / "artifacts" / scene / "IngestScene" / "latest"
     fs = frames(art)
     train, test = fs.select("train"), fs.select("test")
     cfg = classical.ClassicalConfig()
     t0 = time.time()
-    views = [fs.nerf_view(i) for i in train]
+    views = training_views(fs, train)
     cmap = classical.build_map(
-        [rgb for rgb, _ in views], np.stack([K for _, K in views]), fs.R_N33[train],
-        fs.centres_N3[train], cfg,
-    )  # fmt: skip
+        views.images, np.stack(views.K), fs.R_N33[train], fs.centres_N3[train], cfg
+    )
     map_s = time.time() - t0
     Rs, cs, secs = [], [], []
     for i in test:

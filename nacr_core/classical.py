@@ -38,16 +38,6 @@ def sift(rgb: np.ndarray) -> ImageFeatures:
     return ImageFeatures(*features(rgb))
 
 
-def _projection(K, R_wfc, c):
-    R_cw, t_cw = geo.invert_rt(R_wfc, c)
-    return K @ np.concatenate([R_cw, t_cw[:, None]], 1)
-
-
-def _reproj_err(P, X, uv):
-    x = np.concatenate([X, np.ones((len(X), 1))], 1) @ P.T
-    return np.linalg.norm(x[:, :2] / x[:, 2:] - uv, axis=1), x[:, 2]
-
-
 @dataclass
 class ClassicalMap:
     points_N3: np.ndarray
@@ -83,13 +73,13 @@ def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> Clas
             mt = ratio_pairs(feats[i].desc_ND, feats[j].desc_ND, config.ratio)
             if len(mt) < 8:
                 continue
-            Pi = _projection(K_N33[i], R_N33[i], centres_N3[i])
-            Pj = _projection(K_N33[j], R_N33[j], centres_N3[j])
+            Pi = geo.projection_matrix(K_N33[i], R_N33[i], centres_N3[i])
+            Pj = geo.projection_matrix(K_N33[j], R_N33[j], centres_N3[j])
             ui, uj = feats[i].uv_N2[mt[:, 0]], feats[j].uv_N2[mt[:, 1]]
             Xh = cv2.triangulatePoints(Pi, Pj, ui.T, uj.T).T
             X = Xh[:, :3] / Xh[:, 3:]
-            ei, zi = _reproj_err(Pi, X, ui)
-            ej, zj = _reproj_err(Pj, X, uj)
+            ei, zi = geo.reprojection_errors(Pi, X, ui)
+            ej, zj = geo.reprojection_errors(Pj, X, uj)
             ok = (ei < config.max_reproj_px) & (ej < config.max_reproj_px) & (zi > 0) & (zj > 0)
             ri, rj = X[ok] - centres_N3[i], X[ok] - centres_N3[j]
             cos = (ri * rj).sum(1) / (np.linalg.norm(ri, axis=1) * np.linalg.norm(rj, axis=1))

@@ -148,6 +148,19 @@ def cam_directions(uv_N2: np.ndarray, K_33: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def projection_matrix(K_33, R_wfc_33, centre_3) -> np.ndarray:
+    """The 3x4 camera matrix K [R_cw | t_cw] of a camera given world-from-camera R and centre."""
+    R_cw, t_cw = invert_rt(R_wfc_33, centre_3)
+    return K_33 @ np.concatenate([R_cw, t_cw[:, None]], 1)
+
+
+def reprojection_errors(P_34, X_N3, uv_N2) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel distances of the projected points from uv (N,) and the points' depths (N,);
+    points at or behind the camera (depth <= 0) have meaningless distances."""
+    x = np.concatenate([X_N3, np.ones((len(X_N3), 1))], 1) @ P_34.T
+    return np.linalg.norm(x[:, :2] / x[:, 2:] - uv_N2, axis=1), x[:, 2]
+
+
 def plucker_rays(
     uv_N2: np.ndarray, K_33: np.ndarray, R_world_from_cam_33: np.ndarray, centre_3: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -132,10 +132,9 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
 
 def support(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float) -> int:
     """How many 2D-3D matches the pose reprojects within max_error_px (points in front)."""
-    Xc = (X_N3 - centre_3) @ R_wfc_33  # camera coordinates (R_cam_from_world = R_wfc.T)
-    z = Xc[:, 2]
-    uv = (Xc @ K_33.T)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
-    return int(((z > 0) & (np.linalg.norm(uv - uv_N2, axis=1) <= max_error_px)).sum())
+    P = geo.projection_matrix(K_33, R_wfc_33, centre_3)
+    err, z = geo.reprojection_errors(P, X_N3, uv_N2)
+    return int(((z > 0) & (err <= max_error_px)).sum())
 
 
 def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):

@@ -93,13 +93,16 @@ class FlatColour(demo.AnalyticRenderer):
 
 
 def anchor_scene(renderer_cls):
+    """The demo room's mapping frames (real images: the exact renders) and an AnchorBank
+    whose depth comes from `renderer_cls`."""
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
     rng = np.random.default_rng(3)
     mapping = demo.trajectory(rng, 24, phase=0.0, radius=0.6, height=1.3)
     renderer = renderer_cls(cfg.seed)
+    exact = demo.AnalyticRenderer(cfg.seed)
     imgs = [
-        (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
+        (exact.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
         for R, c in mapping
     ]
     bank = refine.AnchorBank(
@@ -177,16 +180,7 @@ def test_a_query_without_an_estimate_is_refined_from_retrieval():
 def test_anchor_pose_is_taken_on_geometry_when_renders_do_not_resemble_the_query():
     """The anchors' real-to-real matches replace a pose 3 deg / 5 cm off even where the
     renders cannot tell poses apart (a photometric test would keep the estimate)."""
-    cfg, K, _, _, mapping = anchor_scene(demo.AnalyticRenderer)
-    flat = FlatColour(cfg.seed)
-    imgs = [
-        (demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0] * 255)
-        .round()
-        .astype(np.uint8)
-        for R, c in mapping
-    ]
-    Rs, cs = np.array([R for R, _ in mapping]), np.array([c for _, c in mapping])
-    bank = refine.AnchorBank(flat, lambda j: (imgs[j], K), Rs, cs, refine.RefineConfig())
+    cfg, K, flat, bank, mapping = anchor_scene(FlatColour)
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
     query = (demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0] * 255).round()
     query = query.astype(np.uint8)
