@@ -225,10 +225,14 @@ class AnalyticRenderer:
     def __init__(self, seed: int = 0, gain_3=(1.0, 1.0, 1.0)):
         self.seed, self.gain = seed, gain_3
 
-    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None):
+    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None, mask=None):
         u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
         d = geo.cam_directions(np.stack([u.ravel(), v.ravel()], 1), K_33) @ R_wfc_33.T
         o = np.broadcast_to(centre_3, d.shape)
         t, surf = cast(o, d)
         rgb = np.clip(surface_colour(o + t[:, None] * d, surf, self.seed) * self.gain, 0, 1)
-        return (rgb.reshape(height, width, 3), t.reshape(height, width), np.ones((height, width)))
+        rgb, t = rgb.reshape(height, width, 3), t.reshape(height, width)
+        acc = np.ones((height, width))
+        if mask is not None:  # as SceneNerf.render_image: nothing outside the mask
+            rgb[~mask], t[~mask], acc[~mask] = 0.0, np.nan, 0.0
+        return rgb, t, acc

@@ -478,21 +478,29 @@ class SceneNerf(nn.Module):
             accs.append(a)
         return torch.cat(rgbs), torch.cat(depths), torch.cat(accs)
 
-    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None):
+    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None, mask=None):
         """RGB (H, W, 3) in [0, 1], depth (H, W) along each pixel's unit ray and accumulated
-        opacity (H, W), as numpy arrays."""
+        opacity (H, W), as numpy arrays. With `mask` (H, W) bool only those pixels are
+        rendered; the others are RGB 0, depth NaN, opacity 0."""
         o, d = pixel_rays(K_33, R_wfc_33, centre_3, width, height)
+        keep = np.ones(len(o), bool) if mask is None else np.asarray(mask, bool).ravel()
+        hw = (height, width)
+        rgb, depth, acc = (
+            np.zeros((*hw, 3), np.float32),
+            np.full(hw, np.nan, np.float32),
+            np.zeros(hw, np.float32),
+        )
+        if not keep.any():
+            return rgb, depth, acc
         dev = self.centre.device
-        rgb, depth, acc = self.render_chunked(
-            torch.as_tensor(o, dtype=torch.float32, device=dev),
-            torch.as_tensor(d, dtype=torch.float32, device=dev),
+        out = self.render_chunked(
+            torch.as_tensor(o[keep], dtype=torch.float32, device=dev),
+            torch.as_tensor(d[keep], dtype=torch.float32, device=dev),
             appearance,
         )
-        return (
-            rgb.reshape(height, width, 3).cpu().numpy(),
-            depth.reshape(height, width).cpu().numpy(),
-            acc.reshape(height, width).cpu().numpy(),
-        )
+        for f, x in zip((rgb, depth, acc), out, strict=True):
+            f.reshape(height * width, -1)[keep] = x.cpu().numpy().reshape(int(keep.sum()), -1)
+        return rgb, depth, acc
 
     # -- persistence
     def save(self, path) -> None:

@@ -159,6 +159,15 @@ def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
     return good, X
 
 
+def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
+    """(H, W) bool: the pixels `lift` reads for keypoints at uv (each one's 3 x 3 block), so
+    a view's depth rendered there alone lifts its keypoints as the whole image would."""
+    mask = np.zeros((height, width), np.uint8)
+    px = np.clip(uv_N2.astype(int), 0, [width - 1, height - 1])
+    mask[px[:, 1], px[:, 0]] = 1
+    return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
+
+
 def correspondences(query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
     """2D-3D matches of the query to a source view with known depth (a render at the estimate,
     or an anchor mapping frame with its rendered depth): SIFT matches whose source keypoint is
@@ -198,7 +207,8 @@ def _lift_and_solve(query_rgb, K_33, src_rgb, src_depth, src_acc, src_K_33, src_
 
 @dataclass
 class Anchor:
-    """A mapping frame near the estimate: its real image and the NeRF's depth at its pose."""
+    """A mapping frame near the estimate: its real image and the NeRF's depth at its pose,
+    rendered only where `lift` reads it for the image's keypoints (NaN elsewhere)."""
 
     rgb: np.ndarray
     depth: np.ndarray
@@ -256,7 +266,8 @@ class AnchorBank:
         if j not in self._cache:
             img, K = self.view(j)
             h, w = img.shape[:2]
-            _, depth, acc = self.nerf.render_image(K, self.R[j], self.c[j], w, h)
+            mask = keypoint_mask(features(img, self.config.sift_contrast)[0], w, h)
+            _, depth, acc = self.nerf.render_image(K, self.R[j], self.c[j], w, h, mask=mask)
             a = Anchor(img, depth, acc, K, self.R[j], self.c[j])
             k = int(nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 2)[1])
             R, c, _, _, _ = _lift_and_solve(

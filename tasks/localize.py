@@ -166,7 +166,7 @@ class RefinePoses(_Queries, _RegressorStage):
     # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
     # 6: retrieved anchors, SIFT contrast threshold 0.02; 7: a failed CRR pose starts from
     # the retrieved mapping frame
-    CODE_VERSION = 8  # 8: anchor poses accepted on geometric support, not NCC
+    CODE_VERSION = 9  # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
     STAGE = "stage2"
     resources = {}
 

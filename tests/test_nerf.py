@@ -215,3 +215,17 @@ def test_ray_sampler_matches_every_pixels_ray():
         np.testing.assert_allclose(d[lo:hi].numpy(), dw, atol=1e-6)
         np.testing.assert_array_equal(rgb[lo:hi].numpy(), imgs[k].reshape(-1, 3) / np.float32(255))
         assert set(ids[lo:hi].tolist()) == {[3, 7][k]}
+
+
+def test_masked_render_matches_the_full_render_on_the_mask(sphere_nerf):
+    model, _, _, test = sphere_nerf
+    K, R, c = test.K[0], test.R_world_from_cam[0], test.centres[0]
+    mask = np.random.default_rng(0).random((24, 32)) < 0.2
+    full = model.render_image(K, R, c, 32, 24)
+    part = model.render_image(K, R, c, 32, 24, mask=mask)
+    for f, p in zip(full, part, strict=True):
+        np.testing.assert_allclose(p[mask], f[mask], rtol=1e-5, atol=1e-6)
+    assert (part[0][~mask] == 0).all() and np.isnan(part[1][~mask]).all()
+    assert (part[2][~mask] == 0).all()
+    none = model.render_image(K, R, c, 32, 24, mask=np.zeros((24, 32), bool))
+    assert np.isnan(none[1]).all() and not none[2].any()

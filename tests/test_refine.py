@@ -246,3 +246,23 @@ def test_lower_sift_contrast_threshold_finds_more_keypoints_on_a_faint_image():
     # the stronger keypoints are found either way: every default one is among the low ones
     d = np.linalg.norm(default[:, None] - low[None], axis=-1).min(1)
     assert np.mean(d < 1e-3) > 0.95
+
+
+def test_depth_at_keypoint_blocks_lifts_as_the_whole_depth_map():
+    """An anchor's depth is rendered only at its keypoints' 3 x 3 blocks: lifting them from
+    that sparse map gives exactly what the full map gives (bilinear depth, edge test)."""
+    cfg = demo.DemoConfig(width=192, height=144)
+    K = demo.intrinsics(cfg)
+    R, c = demo.trajectory(np.random.default_rng(5), 8, phase=0.1, radius=0.6, height=1.3)[2]
+    renderer = demo.AnalyticRenderer(cfg.seed)
+    rgb, depth, acc = renderer.render_image(K, R, c, 192, 144)
+    uv = refine.features((rgb * 255).round().astype(np.uint8))[0]
+    mask = refine.keypoint_mask(uv, 192, 144)
+    assert len(uv) > 50 and mask.mean() < 0.5
+    _, sparse, sparse_acc = renderer.render_image(K, R, c, 192, 144, mask=mask)
+    assert np.isnan(sparse[~mask]).all() and (sparse_acc[~mask] == 0).all()
+    config = refine.RefineConfig()
+    good, X = refine.lift(uv, depth, acc, K, R, c, config)
+    good_s, X_s = refine.lift(uv, sparse, sparse_acc, K, R, c, config)
+    assert good.sum() > 50 and good.tolist() == good_s.tolist()
+    np.testing.assert_array_equal(X, X_s)
