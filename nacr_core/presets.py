@@ -13,7 +13,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         # the regressor sees 192 px images; the NeRF and NPR 384 px ones (see nerf_long_side)
         "ingest": {"long_side": 192, "nerf_long_side": 384},
         "demo": {"width": 192, "height": 144},
-        "nerf": {"steps": 2500, "rays_per_batch": 1024, "depth_rays": 128},
+        # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
+        # exactly such keypoints with this depth (README: Sparse depth)
+        "nerf": {"steps": 2500, "rays_per_batch": 768, "depth_rays": 512, "depth_weight": 1.0},
         "novel_views": {"synthetic_proportion": 0.5},
         "regressor": {"patch": 8, "width": 96},
         "stage1": {"steps": 2500, "lr": 5e-4},
