@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import audit
 from . import geometry as geo
 
 log = logging.getLogger("nacr")
@@ -47,6 +48,9 @@ class Frame:
     height: int
     distortion: np.ndarray | None = None
     """OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) or None for a pinhole image."""
+    rotated_180: bool = False
+    """The stored image is turned by 180 degrees relative to its calibration (found by
+    `fix_orientation`); `load_image` turns it back."""
 
 
 @dataclass
@@ -73,6 +77,9 @@ class IngestConfig:
     0.31% of scale with 192 px images to 0.056 deg / 0.15% with 384 px ones."""
     query_every: int = 8
     """Without a dataset split, frame i (file order) is a query when i % query_every == 0."""
+    orientation_audit: audit.AuditConfig | None = field(default_factory=audit.AuditConfig)
+    """Check every posed image against its pose and turn back the ones stored upside down
+    (`audit.audit_orientation`; on temple_ring: 16 of 47); None: off."""
 
 
 # ----------------------------------------------------------------------------- scene lookup
@@ -392,6 +399,8 @@ def load_image(frame: Frame) -> np.ndarray:
             f"{frame.image_path}: image is {bgr.shape[1]}x{bgr.shape[0]}, but the "
             f"calibration says {frame.width}x{frame.height}"
         )
+    if frame.rotated_180:
+        bgr = np.ascontiguousarray(bgr[::-1, ::-1])
     if frame.distortion is not None:
         bgr = cv2.undistort(bgr, frame.K_33, np.asarray(frame.distortion, dtype=np.float64))
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -405,6 +414,33 @@ def working_image(f: Frame, long_side: int) -> tuple[np.ndarray, np.ndarray]:
     K[0] *= w / f.width  # pixel centres at +0.5: scaling maps edge to edge, so cx' = cx * s
     K[1] *= h / f.height
     return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA), K
+
+
+def fix_orientation(scene: Scene, config: audit.AuditConfig) -> dict:
+    """Audit every frame's image against its pose and mark those stored turned by 180 degrees
+    (`Frame.rotated_180`), so that everything read from them is the right way up. Returns
+    what the manifest records: the frames turned and the count no pair could verify."""
+    views = [working_image(f, min(config.long_side, max(f.width, f.height))) for f in scene.frames]
+    res = audit.audit_orientation(
+        [im for im, _ in views],
+        np.stack([K for _, K in views]),
+        np.stack([f.R_world_from_cam_33 for f in scene.frames]),
+        np.stack([f.centre_3 for f in scene.frames]),
+        config,
+    )
+    turned = [f.frame_id for f, r in zip(scene.frames, res.rotate_180_N) if r]
+    for f, r in zip(scene.frames, res.rotate_180_N):
+        f.rotated_180 = bool(r)
+    if turned:
+        log.warning(
+            "%s: %d images agree with their poses only turned by 180 degrees; ingest turns "
+            "them back: %s", scene.name, len(turned), ", ".join(turned),
+        )  # fmt: skip
+    return {
+        "rotated_180": turned,
+        "orientation_unverified": int((~res.verified_N).sum()),
+        "orientation_pairs": res.pairs,
+    }
 
 
 def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:

@@ -14,7 +14,7 @@ from .base import ArtifactTask, settings
 
 
 class IngestScene(ArtifactTask):
-    CODE_VERSION = 2  # 2: images at the NeRF resolution too
+    CODE_VERSION = 3  # 2: images at the NeRF resolution too; 3: orientation audit
 
     def requires(self):
         return None
@@ -34,6 +34,7 @@ class IngestScene(ArtifactTask):
     def build(self, out_dir: Path) -> dict:
         cfg = self.config()
         scene = datasets.load_scene(self.scene_dir(), query_every=cfg.query_every)
+        audit = cfg.orientation_audit and datasets.fix_orientation(scene, cfg.orientation_audit)
         cols = datasets.ingest(scene, out_dir, cfg)
         dc.write_table(cols, dc.FRAMES, out_dir / "frames.parquet")
         return {
@@ -41,6 +42,7 @@ class IngestScene(ArtifactTask):
             "metric": scene.metric,
             "train_frames": len(scene.split("train")),
             "test_frames": len(scene.split("test")),
+            **(audit or {}),
         }
 
 
