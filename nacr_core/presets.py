@@ -21,6 +21,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         "stage1": {"steps": 2500, "lr": 5e-4},
         # The paper's 1e-6 moves nothing in a few hundred CPU steps; 2e-5 does.
         "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1},
+        # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
+        # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold)
+        "refine": {"max_error_px": 1.0},
     },
     "paper": {
         "ingest": {"long_side": 504},

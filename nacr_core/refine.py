@@ -29,7 +29,10 @@ class RefineConfig:
     min_inliers: int = 12
     """Fewer PnP inliers than this keeps the previous pose."""
     max_error_px: float = 4.0
-    """RANSAC reprojection threshold in pixels."""
+    """RANSAC reprojection threshold in pixels (`cpu`: 1.0). Measured at `cpu` on the same
+    maps and CRR poses (NPR median rot / trans over scale, 4 -> 1.5 -> 1 px): temple_ring
+    0.212 deg / 0.36% -> 0.136 / 0.24% -> 0.127 / 0.20%; fox 0.033 / 0.11% -> 0.034 / 0.10%
+    -> 0.033 / 0.05%; demo 0.134 / 0.38% -> 0.152 / 0.45% -> 0.183 / 0.60%."""
     min_accumulation: float = 0.9
     """Rendered opacity below which a keypoint's depth is not trusted."""
     max_depth_step: float = 0.05
