@@ -114,6 +114,7 @@ def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):
     )
     opts = pycolmap.AbsolutePoseEstimationOptions()
     opts.ransac.max_error = max_error_px
+    opts.ransac.random_seed = 0  # pycolmap's default (-1) seeds each call anew: not reproducible
     res = pycolmap.estimate_and_refine_absolute_pose(uv_N2, X_N3, cam, opts)
     if res is None:
         return None

@@ -166,7 +166,8 @@ class RefinePoses(_Queries, _RegressorStage):
     # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
     # 6: retrieved anchors, SIFT contrast threshold 0.02; 7: a failed CRR pose starts from
     # the retrieved mapping frame
-    CODE_VERSION = 9  # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
+    # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
+    CODE_VERSION = 10  # 10: PnP's RANSAC seeded (reproducible)
     STAGE = "stage2"
     resources = {}
 
