@@ -52,6 +52,9 @@ def describe(scene_dir: Path, stage: str | None, out=sys.stdout) -> None:
             if stage and m:
                 print("    parameters: " + json.dumps(m.get("parameters", {})), file=out)
                 print("    upstream:   " + json.dumps(m.get("upstream", {})), file=out)
+                for k, val in m.get("figures", {}).items():  # e.g. IngestScene's rotated_180
+                    if isinstance(val, list):
+                        print(f"    {k}: " + (", ".join(map(str, val)) or "(none)"), file=out)
 
 
 def show_table(scene_dir: Path, stage: str, name: str, rows: int, out=sys.stdout) -> int:

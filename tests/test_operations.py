@@ -182,6 +182,9 @@ def test_inspect_finished_and_half_finished(roots):
     assert "heldout_psnr=" in text
     assert "RenderViews" in text and "failed" in text  # abandoned build, nobody holds the lock
     buf = io.StringIO()
+    inspection.describe(art / "demo", "IngestScene", out=buf)  # one stage: its list figures too
+    assert "    rotated_180: (none)" in buf.getvalue()
+    buf = io.StringIO()
     assert inspection.show_table(art / "demo", "IngestScene", "frames", 3, out=buf) == 0
     assert "frame_id: string" in buf.getvalue() and "train/seq1-frame-000000" in buf.getvalue()
 
