@@ -22,8 +22,10 @@ PRESETS: dict[str, dict[str, dict]] = {
         # The paper's 1e-6 moves nothing in a few hundred CPU steps; 2e-5 does.
         "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1},
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
-        # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold)
-        "refine": {"max_error_px": 1.0},
+        # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold); anchor keypoints
+        # lifted only where a neighbouring mapping frame confirms the depth (README: Anchor
+        # verification)
+        "refine": {"max_error_px": 1.0, "anchor_verify_px": 0.5},
     },
     "paper": {
         "ingest": {"long_side": 504},

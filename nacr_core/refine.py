@@ -56,6 +56,16 @@ class RefineConfig:
     known pose to within this rotation error..."""
     anchor_max_trans_rel: float = 0.03
     """...and this translation error over the scene scale."""
+    anchor_verify_px: float = 0.0
+    """An anchor keypoint is lifted only where its NeRF point reprojects within this many
+    pixels of the keypoint it matches (SIFT, ratio test) in one of the `anchor_verify_frames`
+    mapping frames nearest the anchor, at their known poses (0: every keypoint with reliable
+    depth is lifted; `cpu`: 0.5). Drops the tail of the NeRF's depth error. Measured at `cpu`
+    on the same maps and CRR poses (NPR median rot / trans over scale, off -> 1 -> 0.5 px):
+    temple_ring 0.127 deg / 0.20% -> 0.097 / 0.16% -> 0.084 / 0.11%; fox 0.031 / 0.08% ->
+    0.045 / 0.07% -> 0.035 / 0.11%; demo 0.131 / 0.41% -> 0.112 / 0.39% -> 0.161 / 0.53%."""
+    anchor_verify_frames: int = 2
+    """Mapping frames that verify an anchor's keypoints."""
 
 
 @dataclass
@@ -197,29 +207,39 @@ def solve(q_uv, X, K_33, width, height, config):
     return (*res, None)
 
 
-def _lift_and_solve(query_rgb, K_33, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
-    """`correspondences` then `solve`: (R, c, inliers, matches, note)."""
-    h, w = query_rgb.shape[:2]
-    q_uv, X, n, note = correspondences(
-        query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config
-    )
-    if note:
-        return None, None, 0, n, note
-    R, c, inl, note = solve(q_uv, X, K_33, w, h, config)
-    return R, c, inl, n, note
-
-
 @dataclass
 class Anchor:
-    """A mapping frame near the estimate: its real image and the NeRF's depth at its pose,
-    rendered only where `lift` reads it for the image's keypoints (NaN elsewhere)."""
+    """A mapping frame near the estimate: its real image's SIFT keypoints and descriptors, and
+    each keypoint's world point from the NeRF's depth at the frame's known pose (NaN where the
+    keypoint is not lifted: unreliable depth, or it failed `anchor_verify_px`)."""
 
-    rgb: np.ndarray
-    depth: np.ndarray
-    acc: np.ndarray
-    K_33: np.ndarray
-    R_wfc_33: np.ndarray
-    centre_3: np.ndarray
+    uv_N2: np.ndarray
+    desc_ND: np.ndarray
+    X_N3: np.ndarray
+
+
+def anchor_correspondences(query_feats, anchor: Anchor, ratio: float):
+    """2D-3D matches of the query (its `features`) to an anchor's lifted keypoints: (query uv
+    (M, 2), world points (M, 3), SIFT matches)."""
+    pairs = ratio_pairs(query_feats[1], anchor.desc_ND, ratio)
+    X = anchor.X_N3[pairs[:, 1]]
+    keep = np.isfinite(X).all(1)
+    return query_feats[0][pairs[keep, 0]], X[keep], len(pairs)
+
+
+def verify_points(uv_N2, desc_ND, X_N3, views, ratio: float, max_px: float) -> np.ndarray:
+    """(N,) bool: keypoints whose world point reprojects within max_px of the keypoint it
+    matches in at least one of `views` ((uv, desc, K, R_wfc, centre) of frames at known
+    poses); a keypoint without a world point (NaN) is never verified."""
+    ok = np.zeros(len(uv_N2), bool)
+    for v_uv, v_desc, K, R, c in views:
+        pairs = ratio_pairs(desc_ND, v_desc, ratio)
+        pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
+        err, z = geo.reprojection_errors(
+            geo.projection_matrix(K, R, c), X_N3[pairs[:, 0]], v_uv[pairs[:, 1]]
+        )
+        ok[pairs[(z > 0) & (err <= max_px), 0]] = True
+    return ok
 
 
 def nearest_frames(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
@@ -242,7 +262,7 @@ class AnchorBank:
         self.R, self.c = R_N33, centres_N3
         self.scale = geo.scene_scale(centres_N3)
         self._cache: dict[int, Anchor | None] = {}
-        self._descs: list[np.ndarray] | None = None
+        self._feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.checks: dict[int, tuple[float, float]] = {}
 
     def trusted(self) -> list[Anchor]:
@@ -259,28 +279,53 @@ class AnchorBank:
         """The `config.retrieval` mapping frames with the most ratio-test SIFT matches."""
         if self.config.retrieval <= 0:
             return []
-        if self._descs is None:
-            contrast = self.config.sift_contrast
-            self._descs = [features(self.view(j)[0], contrast)[1] for j in range(len(self.R))]
         desc = features(query_rgb, self.config.sift_contrast)[1]
-        votes = np.array([len(ratio_pairs(desc, d, self.config.ratio)) for d in self._descs])
+        votes = np.array(
+            [
+                len(ratio_pairs(desc, self.features(j)[1], self.config.ratio))
+                for j in range(len(self.R))
+            ]
+        )
         return [int(j) for j in np.argsort(-votes, kind="stable")[: self.config.retrieval]]
+
+    def features(self, j: int):
+        """Mapping frame j's SIFT keypoints and descriptors (computed once)."""
+        if j not in self._feats:
+            self._feats[j] = features(self.view(j)[0], self.config.sift_contrast)
+        return self._feats[j]
 
     def get(self, j: int) -> Anchor | None:
         if j not in self._cache:
             img, K = self.view(j)
             h, w = img.shape[:2]
-            mask = keypoint_mask(features(img, self.config.sift_contrast)[0], w, h)
-            _, depth, acc = self.nerf.render_image(K, self.R[j], self.c[j], w, h, mask=mask)
-            a = Anchor(img, depth, acc, K, self.R[j], self.c[j])
-            k = int(nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 2)[1])
-            R, c, _, _, _ = _lift_and_solve(
-                *self.view(k), img, depth, acc, K, self.R[j], self.c[j], self.config
+            uv, desc = self.features(j)
+            _, depth, acc = self.nerf.render_image(
+                K, self.R[j], self.c[j], w, h, mask=keypoint_mask(uv, w, h)
             )
+            good, X_good = lift(uv, depth, acc, K, self.R[j], self.c[j], self.config)
+            X = np.full((len(uv), 3), np.nan)
+            X[good] = X_good
+            near = nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 1 + max(
+                1, self.config.anchor_verify_frames))[1:]  # fmt: skip
+            k = int(near[0])
+            q_uv, q_X, _ = anchor_correspondences(
+                self.features(k), Anchor(uv, desc, X), self.config.ratio
+            )
+            kimg, kK = self.view(k)
+            R, c, _, _ = solve(q_uv, q_X, kK, kimg.shape[1], kimg.shape[0], self.config)
             rot = np.inf if R is None else geo.rotation_error_deg(R, self.R[k])
             tr = np.inf if R is None else geo.translation_error(c, self.c[k]) / self.scale
             ok = rot <= self.config.anchor_max_rot_deg and tr <= self.config.anchor_max_trans_rel
-            self._cache[j], self.checks[j] = (a if ok else None), (rot, tr)
+            if ok and self.config.anchor_verify_px > 0:
+                views = [
+                    (*self.features(int(i)), self.view(int(i))[1], self.R[i], self.c[i])
+                    for i in near[: self.config.anchor_verify_frames]
+                ]
+                ver = verify_points(uv, desc, X, views, self.config.ratio,
+                                    self.config.anchor_verify_px)  # fmt: skip
+                X[~ver] = np.nan
+            self._cache[j] = Anchor(uv, desc, X) if ok else None
+            self.checks[j] = (rot, tr)
             if self.log:
                 self.log(f"anchor {j}: self-check {rot:.2f} deg, {tr:.4f} of scale -> "
                          + ("trusted" if ok else "not used"))  # fmt: skip
@@ -315,12 +360,11 @@ def refine(
     score = photometric_score(query_rgb, rgb)
     refined, n_matches, note = False, 0, None
     cands, fixed = [], (np.zeros((0, 2)), np.zeros((0, 3)))
+    q_feats = features(query_rgb, config.sift_contrast) if anchors else None
     for a in anchors:
-        q_uv, X, n, why = correspondences(
-            query_rgb, a.rgb, a.depth, a.acc, a.K_33, a.R_wfc_33, a.centre_3, config
-        )
+        q_uv, X, n = anchor_correspondences(q_feats, a, config.ratio)
         n_matches = max(n_matches, n)
-        Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config) if not why else (None,) * 4
+        Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config)
         if Ra is not None:
             cands.append((inl, Ra, ca, q_uv, X))
             if config.joint_anchors:  # world points of an anchor that solved: kept for later

@@ -167,7 +167,8 @@ class RefinePoses(_Queries, _RegressorStage):
     # 6: retrieved anchors, SIFT contrast threshold 0.02; 7: a failed CRR pose starts from
     # the retrieved mapping frame
     # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
-    CODE_VERSION = 10  # 10: PnP's RANSAC seeded (reproducible)
+    # 10: PnP's RANSAC seeded (reproducible)
+    CODE_VERSION = 11  # 11: anchor keypoints verified by neighbouring mapping frames
     STAGE = "stage2"
     resources = {}
 

@@ -92,9 +92,9 @@ class FlatColour(demo.AnalyticRenderer):
         return np.full_like(rgb, 0.5), depth, acc
 
 
-def anchor_scene(renderer_cls):
+def anchor_scene(renderer_cls, **config):
     """The demo room's mapping frames (real images: the exact renders) and an AnchorBank
-    whose depth comes from `renderer_cls`."""
+    whose depth comes from `renderer_cls` (RefineConfig fields: `config`)."""
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
     rng = np.random.default_rng(3)
@@ -110,7 +110,7 @@ def anchor_scene(renderer_cls):
         lambda j: (imgs[j], K),
         np.array([R for R, _ in mapping]),
         np.array([c for _, c in mapping]),
-        refine.RefineConfig(),
+        refine.RefineConfig(**config),
     )
     return cfg, K, renderer, bank, mapping
 
@@ -215,6 +215,63 @@ def test_anchor_self_check_rejects_wrong_depth():
     R, c = mapping[3]
     assert bank.near(R, c) == []  # depth 15% off: no anchor recovers its neighbour's pose
     assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks.values())
+
+
+def test_verify_points_keeps_points_a_known_view_confirms():
+    """A keypoint's world point is verified where it reprojects onto the keypoint it matches
+    in a view at a known pose; a point 10% too deep, one without a point (NaN) and one no view
+    matches are not."""
+    K = geo.intrinsics_matrix(300.0, 300.0, 160.0, 120.0)
+    rng = np.random.default_rng(4)
+    uv = rng.uniform([20, 20], [300, 220], (21, 2))  # the anchor: identity pose at the origin
+    X = geo.cam_directions(uv, K) * rng.uniform(1.5, 2.5, (21, 1))
+    desc = rng.normal(size=(21, 128)).astype(np.float32)
+
+    def project(X_N3, R, c):  # pinhole with K's focal 300 and principal point (160, 120)
+        x = (X_N3 - c) @ R  # camera coordinates (R: world from camera)
+        return x[:, :2] / x[:, 2:] * 300.0 + [160.0, 120.0]
+
+    poses = [
+        (geo.rotation_from_axis_angle(np.array([0, 0.15, 0])), np.array([0.4, 0, 0])),
+        (geo.rotation_from_axis_angle(np.array([0.1, 0, 0])), np.array([0, 0.4, 0])),
+    ]
+    seen = [slice(0, 15), slice(10, 20)]
+    views = [(project(X[s], R, c), desc[s], K, R, c) for (R, c), s in zip(poses, seen)]
+    lifted = X.copy()
+    lifted[[3, 4]] *= 1.1  # depth 10% off along the anchor's rays: seen by the first view only
+    lifted[17] = np.nan
+    ok = refine.verify_points(uv, desc, lifted, views, 0.8, 0.5)
+    want = np.ones(21, bool)
+    want[[3, 4, 17, 20]] = False  # 20: in no view
+    assert ok.tolist() == want.tolist()
+    # the 10% depth error moves those points by pixels in the first view
+    shift = project(lifted[[3, 4]], *poses[0]) - views[0][0][[3, 4]]
+    assert (np.linalg.norm(shift, axis=1) > 2).all()
+
+
+class LowerHalfOff(demo.AnalyticRenderer):
+    """The demo room with the depth of the image's lower half 5% too long."""
+
+    def render_image(self, *args, **kwargs):
+        rgb, depth, acc = super().render_image(*args, **kwargs)
+        depth = depth.copy()
+        depth[depth.shape[0] // 2 :] *= 1.05
+        return rgb, depth, acc
+
+
+def test_anchor_verification_drops_the_keypoints_with_wrong_depth():
+    """An anchor whose NeRF depth is 5% off on half the image still passes its self-check;
+    verified by its neighbours at 0.5 px, it keeps only keypoints of the right half, each
+    lifted exactly as with the true depth."""
+    exact = anchor_scene(demo.AnalyticRenderer)[3].get(3)
+    bank = anchor_scene(LowerHalfOff)[3]
+    plain = bank.get(3)
+    lower = plain.uv_N2[:, 1] > 72
+    assert plain is not None and np.isfinite(plain.X_N3[lower]).all(1).sum() > 50
+    a = anchor_scene(LowerHalfOff, anchor_verify_px=0.5)[3].get(3)
+    kept = np.isfinite(a.X_N3).all(1)
+    assert kept.sum() >= 3 and not kept[lower].any()
+    np.testing.assert_allclose(a.X_N3[kept], exact.X_N3[kept], atol=1e-9)
 
 
 def test_lift_closed_form_and_depth_edges():
