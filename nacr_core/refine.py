@@ -263,6 +263,7 @@ class AnchorBank:
         self.scale = geo.scene_scale(centres_N3)
         self._cache: dict[int, Anchor | None] = {}
         self._feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._camera: dict[int, tuple[np.ndarray, int, int]] = {}
         self.checks: dict[int, tuple[float, float]] = {}
 
     def trusted(self) -> list[Anchor]:
@@ -289,16 +290,22 @@ class AnchorBank:
         return [int(j) for j in np.argsort(-votes, kind="stable")[: self.config.retrieval]]
 
     def features(self, j: int):
-        """Mapping frame j's SIFT keypoints and descriptors (computed once)."""
+        """Mapping frame j's SIFT keypoints and descriptors (computed once, with `camera`)."""
         if j not in self._feats:
-            self._feats[j] = features(self.view(j)[0], self.config.sift_contrast)
+            img, K = self.view(j)
+            self._camera[j] = K, img.shape[1], img.shape[0]
+            self._feats[j] = features(img, self.config.sift_contrast)
         return self._feats[j]
+
+    def camera(self, j: int) -> tuple[np.ndarray, int, int]:
+        """Mapping frame j's intrinsics, width and height."""
+        self.features(j)
+        return self._camera[j]
 
     def get(self, j: int) -> Anchor | None:
         if j not in self._cache:
-            img, K = self.view(j)
-            h, w = img.shape[:2]
             uv, desc = self.features(j)
+            K, w, h = self.camera(j)
             _, depth, acc = self.nerf.render_image(
                 K, self.R[j], self.c[j], w, h, mask=keypoint_mask(uv, w, h)
             )
@@ -311,14 +318,13 @@ class AnchorBank:
             q_uv, q_X, _ = anchor_correspondences(
                 self.features(k), Anchor(uv, desc, X), self.config.ratio
             )
-            kimg, kK = self.view(k)
-            R, c, _, _ = solve(q_uv, q_X, kK, kimg.shape[1], kimg.shape[0], self.config)
+            R, c, _, _ = solve(q_uv, q_X, *self.camera(k), self.config)
             rot = np.inf if R is None else geo.rotation_error_deg(R, self.R[k])
             tr = np.inf if R is None else geo.translation_error(c, self.c[k]) / self.scale
             ok = rot <= self.config.anchor_max_rot_deg and tr <= self.config.anchor_max_trans_rel
             if ok and self.config.anchor_verify_px > 0:
                 views = [
-                    (*self.features(int(i)), self.view(int(i))[1], self.R[i], self.c[i])
+                    (*self.features(int(i)), self.camera(int(i))[0], self.R[i], self.c[i])
                     for i in near[: self.config.anchor_verify_frames]
                 ]
                 ver = verify_points(uv, desc, X, views, self.config.ratio,

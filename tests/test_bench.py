@@ -1,8 +1,9 @@
 """The benchmark harness on a tiny setting: every promised column is present and finite."""
 
+import json
 import math
 
-from bench import run
+from bench import npr, run
 
 
 def test_bench_harness_smoke(tmp_path, monkeypatch):
@@ -47,3 +48,14 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     for r in scaling:
         assert r["map_s"] > 0 and r["map_peak_mb"] > 50
         assert math.isfinite(r["time_ratio"]) and math.isfinite(r["memory_ratio"])
+
+    # bench.npr with the preset's settings on that map reproduces RefinePoses' figures (the
+    # same NeRF, CRR poses and seeded PnP); a variant with no anchors is another refinement
+    variants = ["--variant", "{}", "--variant", json.dumps({"anchors": 0, "retrieval": 0})]
+    base, bare = npr.main(
+        ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", *variants]
+    )
+    assert base["queries"] == bare["queries"] > 0
+    assert base["median_rot_deg"] == scene["npr_median_rot_deg"]
+    assert base["median_trans_rel"] == scene["npr_median_trans_rel"]
+    assert json.loads(bare["variant"]) == {"anchors": 0, "retrieval": 0}

@@ -1,0 +1,99 @@
+"""NPR settings compared on one map: each variant refines the same CRR poses with the same
+NeRF (the artifacts that RefinePoses of the scene and preset reads under <out>, as bench.run
+leaves them; built first where absent), so only the refinement settings differ. Prints JSON
+lines (per variant and scene) and a table.
+
+    python -m bench.npr [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
+                        [--variant '{"anchor_verify_px": 0}' ...]
+
+A variant is a JSON object of RefineConfig fields over the preset's; none given: the preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import luigi
+
+from bench.run import SHARED, data_root_for, roots, table
+from nacr_core import geometry as geo
+from nacr_core import metrics, nerf, presets, refine
+from tasks.common import frames
+from tasks.localize import read_poses
+
+
+def map_dirs(scene: str, preset: str, out: Path) -> dict[str, Path]:
+    """The IngestScene, FitNerf and LocalizeQueries artifacts RefinePoses reads (built where
+    absent)."""
+    import pipeline
+
+    with roots(data_root_for(scene, out), out / "artifacts", preset):
+        task = pipeline.RefinePoses(scene=scene)
+        names = ("IngestScene", "FitNerf", "LocalizeQueries")
+        if not luigi.build([task.requires()[n] for n in names], local_scheduler=True,
+                           log_level="WARNING"):  # fmt: skip
+            raise RuntimeError(f"could not build the map of {scene}")
+        return {n: task.upstream_dir(n) for n in names}
+
+
+def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict) -> dict:
+    fs = frames(dirs["IngestScene"])
+    train, test = fs.select("train"), fs.select("test")
+    model = nerf.SceneNerf.load(dirs["FitNerf"] / "nerf.pt")
+    crr = read_poses(dirs["LocalizeQueries"] / "poses.parquet")
+    cfg = presets.resolve(preset, "refine", refine.RefineConfig, **overrides)
+    bank = refine.AnchorBank(
+        model, lambda j: fs.nerf_view(train[j]), fs.R_N33[train], fs.centres_N3[train], cfg
+    )
+    Rs, cs, t0 = [], [], time.time()
+    for i in test:
+        query, K = fs.nerf_view(i)
+        _, R, c, _ = crr[fs.frame_ids[i]]
+        ref, start = refine.refine_query(model, bank, query, K, R, c, cfg)
+        # as RefinePoses: an unrefined query keeps CRR's pose; from a retrieved start
+        # (CRR failed) only a refined pose is a pose
+        lost = ref is None or (start is not None and not ref.refined)
+        Rs.append(None if lost else ref.R_world_from_cam_33)
+        cs.append(None if lost else ref.centre_3)
+    secs = (time.time() - t0) / max(len(test), 1)
+    fids = [fs.frame_ids[i] for i in test]
+    err = metrics.pose_errors(fids, Rs, cs, fs.R_N33[test], fs.centres_N3[test])
+    summary = metrics.summarise(err, geo.scene_scale(fs.centres_N3[train]), False, secs)
+    return {
+        "bench": "npr",
+        "scene": scene,
+        "variant": json.dumps(overrides, sort_keys=True),
+        **{k: summary[k] for k in ("queries", "median_rot_deg", "median_trans_rel")},
+        "per_query_rot_deg": [round(float(r), 4) for r in err.rot_deg],
+        "anchors_trusted": len(bank.trusted()),
+        "seconds_per_query": secs,
+    }
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", default="bench-artifacts", type=Path, help="bench.run's --out")
+    ap.add_argument("--scenes", nargs="+", default=["demo", "fox", "temple_ring"])
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--variant", action="append", type=json.loads, default=None)
+    args = ap.parse_args(argv)
+    rows = []
+    for scene in args.scenes:
+        if scene != "demo" and not (SHARED / scene).is_dir():
+            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
+            continue
+        dirs = map_dirs(scene, args.preset, args.out)
+        for overrides in args.variant or [{}]:
+            rows.append(run_variant(scene, dirs, args.preset, overrides))
+            print(json.dumps(rows[-1]), flush=True)
+    keys = ["scene", "variant", "median_rot_deg", "median_trans_rel", "seconds_per_query"]
+    print("\n" + table(rows, keys))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
