@@ -65,7 +65,7 @@ class RefineConfig:
     temple_ring 0.127 deg / 0.20% -> 0.097 / 0.16% -> 0.084 / 0.11%; fox 0.031 / 0.08% ->
     0.045 / 0.07% -> 0.035 / 0.11%; demo 0.131 / 0.41% -> 0.112 / 0.39% -> 0.161 / 0.53%."""
     anchor_verify_frames: int = 2
-    """Mapping frames that verify an anchor's keypoints."""
+    """Mapping frames that verify an anchor's keypoints (at least 1 is used)."""
 
 
 @dataclass
@@ -312,8 +312,9 @@ class AnchorBank:
             good, X_good = lift(uv, depth, acc, K, self.R[j], self.c[j], self.config)
             X = np.full((len(uv), 3), np.nan)
             X[good] = X_good
-            near = nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 1 + max(
-                1, self.config.anchor_verify_frames))[1:]  # fmt: skip
+            n_verify = max(1, self.config.anchor_verify_frames)
+            near = nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 1 + n_verify)
+            near = near[1:]  # the nearest is the frame itself
             k = int(near[0])
             q_uv, q_X, _ = anchor_correspondences(
                 self.features(k), Anchor(uv, desc, X), self.config.ratio
@@ -325,7 +326,7 @@ class AnchorBank:
             if ok and self.config.anchor_verify_px > 0:
                 views = [
                     (*self.features(int(i)), self.camera(int(i))[0], self.R[i], self.c[i])
-                    for i in near[: self.config.anchor_verify_frames]
+                    for i in near
                 ]
                 ver = verify_points(uv, desc, X, views, self.config.ratio,
                                     self.config.anchor_verify_px)  # fmt: skip
