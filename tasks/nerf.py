@@ -179,7 +179,7 @@ class FilterViews(_NovelViewTask):
         return {
             "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
             "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
-            "RenderViews": RenderViews(scene=self.scene, preset=self.preset),
+            "RenderViews": self.clone(RenderViews),  # with this task's synthetic_proportion
         }
 
     def config(self):

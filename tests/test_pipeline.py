@@ -10,6 +10,7 @@ import numpy as np
 
 import data_contracts as dc
 import pipeline
+from tasks.common import frames
 from tasks.localize import read_poses
 
 STAGES = pipeline.STAGES
@@ -123,3 +124,22 @@ def test_mu_rekeys_stage_two_but_not_stage_one(roots):
     s2, s2_mu0 = pipeline.TrainStage2(scene="demo"), pipeline.TrainStage2(scene="demo", mu=0.0)
     assert s2.version() != s2_mu0.version()
     assert s2.upstream()["TrainStage1"].version() == s2_mu0.upstream()["TrainStage1"].version()
+
+
+def test_synthetic_proportion_reaches_the_rendered_views(roots):
+    """`--synthetic-proportion` on a training stage renders that many views per mapping frame
+    (the tiny preset's 0.3 otherwise), and only the novel-view stages and below re-key."""
+    s1 = pipeline.TrainStage1(scene="demo", synthetic_proportion=0.6)
+    fv = s1.upstream()["FilterViews"]
+    rv = fv.upstream()["RenderViews"]
+    default = pipeline.TrainStage1(scene="demo").upstream()["FilterViews"]
+    assert rv.version() != default.upstream()["RenderViews"].version()
+    assert fv.upstream()["FitNerf"].version() == default.upstream()["FitNerf"].version()
+    assert luigi.build([fv, default], local_scheduler=True, log_level="WARNING")
+    n_train = len(frames(fv.upstream_dir("IngestScene")).select("train"))
+    slots = [
+        dc.read_manifest(t.artifact_dir / "manifest.json")["figures"]["slots"]
+        for t in (fv, default)
+    ]
+    assert slots == [round(0.6 * n_train), round(0.3 * n_train)]
+    assert len(frames(rv.artifact_dir)) == slots[0]
