@@ -54,11 +54,10 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
         query, K = fs.nerf_view(i)
         _, R, c, _ = crr[fs.frame_ids[i]]
         ref, start = refine.refine_query(model, bank, query, K, R, c, cfg)
-        # as RefinePoses: an unrefined query keeps CRR's pose; from a retrieved start
-        # (CRR failed) only a refined pose is a pose
-        lost = ref is None or (start is not None and not ref.refined)
-        Rs.append(None if lost else ref.R_world_from_cam_33)
-        cs.append(None if lost else ref.centre_3)
+        # as RefinePoses: an unrefined query keeps CRR's pose (`refine.lost`)
+        none = refine.lost(ref, start)
+        Rs.append(None if none else ref.R_world_from_cam_33)
+        cs.append(None if none else ref.centre_3)
     secs = (time.time() - t0) / max(len(test), 1)
     fids = [fs.frame_ids[i] for i in test]
     err = metrics.pose_errors(fids, Rs, cs, fs.R_N33[test], fs.centres_N3[test])

@@ -144,11 +144,16 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
     return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
 
 
-def support(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float) -> int:
-    """How many 2D-3D matches the pose reprojects within max_error_px (points in front)."""
+def reprojects_within(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float):
+    """(N,) bool: the 2D-3D matches the pose reprojects within max_error_px (points in front)."""
     P = geo.projection_matrix(K_33, R_wfc_33, centre_3)
     err, z = geo.reprojection_errors(P, X_N3, uv_N2)
-    return int(((z > 0) & (err <= max_error_px)).sum())
+    return (z > 0) & (err <= max_error_px)
+
+
+def support(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float) -> int:
+    """How many 2D-3D matches the pose reprojects within max_error_px (points in front)."""
+    return int(reprojects_within(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px).sum())
 
 
 def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
@@ -235,10 +240,9 @@ def verify_points(uv_N2, desc_ND, X_N3, views, ratio: float, max_px: float) -> n
     for v_uv, v_desc, K, R, c in views:
         pairs = ratio_pairs(desc_ND, v_desc, ratio)
         pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
-        err, z = geo.reprojection_errors(
-            geo.projection_matrix(K, R, c), X_N3[pairs[:, 0]], v_uv[pairs[:, 1]]
+        ok[pairs[reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px), 0]] = (
+            True
         )
-        ok[pairs[(z > 0) & (err <= max_px), 0]] = True
     return ok
 
 
@@ -262,8 +266,7 @@ class AnchorBank:
         self.R, self.c = R_N33, centres_N3
         self.scale = geo.scene_scale(centres_N3)
         self._cache: dict[int, Anchor | None] = {}
-        self._feats: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._camera: dict[int, tuple[np.ndarray, int, int]] = {}
+        self._frames: dict[int, tuple] = {}  # j -> (uv, desc, K, width, height)
         self.checks: dict[int, tuple[float, float]] = {}
 
     def trusted(self) -> list[Anchor]:
@@ -289,18 +292,22 @@ class AnchorBank:
         )
         return [int(j) for j in np.argsort(-votes, kind="stable")[: self.config.retrieval]]
 
-    def features(self, j: int):
-        """Mapping frame j's SIFT keypoints and descriptors (computed once, with `camera`)."""
-        if j not in self._feats:
+    def _frame(self, j: int) -> tuple:
+        """Mapping frame j's SIFT keypoints, descriptors, intrinsics, width and height, from
+        one read of its image."""
+        if j not in self._frames:
             img, K = self.view(j)
-            self._camera[j] = K, img.shape[1], img.shape[0]
-            self._feats[j] = features(img, self.config.sift_contrast)
-        return self._feats[j]
+            uv, desc = features(img, self.config.sift_contrast)
+            self._frames[j] = uv, desc, K, img.shape[1], img.shape[0]
+        return self._frames[j]
+
+    def features(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mapping frame j's SIFT keypoints and descriptors."""
+        return self._frame(j)[:2]
 
     def camera(self, j: int) -> tuple[np.ndarray, int, int]:
         """Mapping frame j's intrinsics, width and height."""
-        self.features(j)
-        return self._camera[j]
+        return self._frame(j)[2:]
 
     def get(self, j: int) -> Anchor | None:
         if j not in self._cache:
@@ -405,6 +412,12 @@ def refine(
         rgb, depth, acc = out
     note = None if refined else note
     return Refinement(R, c, refined, inliers, n_matches, time.time() - t0, note)
+
+
+def lost(ref: Refinement | None, start: int | None) -> bool:
+    """Whether `refine_query`'s result leaves the query without a pose: nothing to refine,
+    or a retrieved start (CRR failed) that did not refine."""
+    return ref is None or (start is not None and not ref.refined)
 
 
 def refine_query(

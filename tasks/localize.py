@@ -204,9 +204,10 @@ class RefinePoses(_Queries, _RegressorStage):
             t0 = time.time()  # the anchors' first renders and self-checks count too
             base = dict(frame_id=fid, mean_confidence=row["mean_confidence"])
             ref, start = refine.refine_query(model, bank, query, K, R, c, cfg)
+            no_pose = refine.lost(ref, start)
             start = None if start is None else fs.frame_ids[train[start]]
             seconds = time.time() - t0 + row["seconds"]
-            if ref is None or (start and not ref.refined):
+            if no_pose:
                 note = f"no CRR pose to refine ({row['note']})"
                 if ref is not None:
                     note += f"; NPR from mapping frame {start}: {ref.note}"

@@ -50,7 +50,7 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
         assert math.isfinite(r["time_ratio"]) and math.isfinite(r["memory_ratio"])
 
     # bench.npr with the preset's settings on that map reproduces RefinePoses' figures (the
-    # same NeRF, CRR poses and seeded PnP); a variant with no anchors is another refinement
+    # same NeRF, CRR poses and seeded PnP); a second variant runs beside it under its label
     variants = ["--variant", "{}", "--variant", json.dumps({"anchors": 0, "retrieval": 0})]
     base, bare = npr.main(
         ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", *variants]
