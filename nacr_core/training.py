@@ -60,6 +60,12 @@ class TrainConfig:
     """Per-image random channel gains in 1 +- jitter and offsets in +- jitter / 2 (robustness
     to lighting changes between mapping and query); 0 disables. Not applied where frozen
     features are cached (they are of the unjittered image)."""
+    rotation_deg: float = 0.0
+    """Each step's images as their cameras would see them turned about their centres by a
+    random rotation of up to this angle: a homography, exact for a pure rotation, so new
+    orientations with real pixels (ACE's rotation augmentation, here in 3D). Patches that
+    leave the source image are not drawn. 0 disables; not applied where frozen features are
+    cached."""
 
 
 @dataclass
@@ -139,6 +145,37 @@ def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
     for sel, v_ in out:
         res[sel] = v_
     return res
+
+
+def turn_views(batch_B3HW, K_B33, R_B33, max_deg: float, patch: int, rng: np.random.Generator):
+    """The images as their cameras would see them turned about their centres by random
+    rotations Q of up to `max_deg` (uniform axis and angle): the pixel u' of the turned view
+    shows the source pixel K Q K^-1 u'. Returns the turned images (zeros outside the source),
+    world_from_cam rotations R Q and which patches (B, N, row-major) lie wholly inside the
+    source image."""
+    B, _, H, W = batch_B3HW.shape
+    axis = rng.normal(size=(B, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.deg2rad(rng.uniform(0, max_deg, (B, 1)))
+    Q = np.stack([geo.rotation_from_axis_angle(a) for a in axis * angle])
+    Q = torch.as_tensor(Q, dtype=K_B33.dtype, device=K_B33.device)
+    Hm = K_B33 @ Q @ torch.linalg.inv(K_B33)
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=K_B33.dtype, device=K_B33.device) + 0.5,
+        torch.arange(W, dtype=K_B33.dtype, device=K_B33.device) + 0.5,
+        indexing="ij",
+    )
+    uv1 = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)
+    src = torch.einsum("bij,nj->bni", Hm, uv1)
+    src = src[..., :2] / src[..., 2:].clamp_min(1e-9)  # behind the camera: far outside
+    grid = (src / torch.tensor([W, H], dtype=src.dtype, device=src.device) * 2 - 1).reshape(
+        B, H, W, 2
+    )
+    turned = F.grid_sample(batch_B3HW, grid, align_corners=False, padding_mode="zeros")
+    inside = (grid.abs() <= 1).all(-1).to(batch_B3HW.dtype)[:, None]
+    inside = inside[..., : H // patch * patch, : W // patch * patch]
+    whole = F.avg_pool2d(inside, patch).flatten(1) > 1 - 1e-6
+    return turned, R_B33 @ Q, whole
 
 
 def jitter_colours(batch_B3HW, amount: float, rng: np.random.Generator):
@@ -226,17 +263,25 @@ def train(
                 cs.append(s.centres[i])
                 labels.append(label)
         batch = clean = torch.stack(imgs).to(device)
-        if config.colour_jitter > 0 and cache is None:
-            batch = jitter_colours(batch, config.colour_jitter, rng)
         K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
+        trainable = None  # patches that may be drawn (None: all)
+        if config.rotation_deg > 0 and cache is None:
+            clean, R, trainable = turn_views(
+                clean, K, R, config.rotation_deg, model.config.patch, rng
+            )
+            batch = clean
+        if config.colour_jitter > 0 and cache is None:
+            batch = jitter_colours(batch, config.colour_jitter, rng)
         cached = tuple(torch.cat(p) for p in zip(*states)) if cache is not None else None
         x, early, uv = model.features(batch, cached)
         B, N, C = x.shape
         d_gt, m_gt = gt_rays(model, K, R, c, uv)
+        pool = B * N if trainable is None else np.flatnonzero(trainable.cpu().numpy().ravel())
+        n_pool = pool if trainable is None else len(pool)
         pick = torch.as_tensor(
-            rng.choice(B * N, size=min(config.patches_per_step, B * N), replace=False),
+            rng.choice(pool, size=min(config.patches_per_step, n_pool), replace=False),
             device=device,
         )
         b_idx, n_idx = pick // N, pick % N

@@ -42,7 +42,8 @@ def test_ray_confidence_loss_matches_hand_computation():
     )
 
 
-def test_training_cuts_the_ray_loss(tmp_path):
+@pytest.mark.parametrize("rotation_deg", [0.0, 10.0])
+def test_training_cuts_the_ray_loss(tmp_path, rotation_deg):
     real = tiny_scene(tmp_path)
     model = training.make_model(real, np.array([0, 3]), TINY, "cpu")
     cfg = training.TrainConfig(
@@ -52,11 +53,12 @@ def test_training_cuts_the_ray_loss(tmp_path):
         synthetic_per_step=0,
         patches_per_step=256,
         log_every=40,
+        rotation_deg=rotation_deg,
     )
     rows = training.train(model, real, None, cfg, seed=0)
     err = [r["value"] for r in rows if r["metric"] == "dir_err_deg"]
     assert err[-1] < err[0] / 2, err
-    # predictions on the training images agree with the logged error
+    # predictions on the (unturned) training images agree with the logged error
     assert training.centre_rays_error(model, real) < err[0] / 2
 
 
@@ -180,3 +182,30 @@ def test_rendering_loss_moves_a_perturbed_ray_towards_the_true_one(sphere_nerf):
     before, after = start.norm(dim=-1)[edge], offset.detach().norm(dim=-1)[edge]
     assert torch.median(after) < 0.5 * torch.median(before), after
     assert (after < before).float().mean() > 0.7
+
+
+def test_turned_views_show_what_the_turned_camera_sees():
+    # Source image = its own pixel coordinates (bilinear sampling reproduces a linear ramp
+    # exactly), so each turned pixel says which source pixel it shows. Expected: the source
+    # pixel that the turned camera's ray through that pixel hits, found through the world frame.
+    H, W, p = 72, 96, 8
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    img = torch.as_tensor(np.stack([u, v, np.ones_like(u)]))[None]
+    K = torch.tensor([[100.0, 0, 47], [0, 110, 36], [0, 0, 1]], dtype=torch.float64)[None]
+    R = torch.as_tensor(geo.rotation_from_axis_angle(np.array([0.3, -0.2, 0.5])))[None]
+    out, R2, whole = training.turn_views(img, K, R, 10.0, p, np.random.default_rng(3))
+    R, R2, K = R[0].numpy(), R2[0].numpy(), K[0].numpy()
+    angle = np.rad2deg(np.arccos((np.trace(R.T @ R2) - 1) / 2))
+    assert 1.0 < angle <= 10.0 and geo.is_rotation(R2)
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    world = geo.cam_directions(uv, K) @ R2.T
+    src = (world @ R) @ K.T
+    src = src[:, :2] / src[:, 2:]
+    inside = ((src >= 0.5) & (src <= [W - 0.5, H - 0.5])).all(1)
+    assert 0.5 < inside.mean() < 0.95  # the turn moved part of the view off the image
+    got = out[0, :2].reshape(2, -1).T.numpy()
+    np.testing.assert_allclose(got[inside], src[inside], atol=1e-9)
+    # a patch may be drawn exactly when all of its pixels lie inside the source image
+    in_img = ((src >= 0) & (src <= [W, H])).all(1).reshape(H, W)
+    expect = in_img.reshape(H // p, p, W // p, p).all((1, 3)).ravel()
+    np.testing.assert_array_equal(whole[0].numpy(), expect)
