@@ -18,9 +18,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         "nerf": {"steps": 2500, "rays_per_batch": 768, "depth_rays": 512, "depth_weight": 1.0},
         "novel_views": {"synthetic_proportion": 0.5},
         "regressor": {"patch": 8, "width": 96},
-        "stage1": {"steps": 2500, "lr": 5e-4},
+        # views turned about their camera centres by up to 0.22 of the field of view (10 deg at
+        # 45 deg): new orientations from real pixels (README: Turned views)
+        "stage1": {"steps": 2500, "lr": 5e-4, "turn": 0.22},
         # The paper's 1e-6 moves nothing in a few hundred CPU steps; 2e-5 does.
-        "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1},
+        "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1, "turn": 0.22},
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold); anchor keypoints
         # lifted only where a neighbouring mapping frame confirms the depth (README: Anchor

@@ -60,12 +60,15 @@ class TrainConfig:
     """Per-image random channel gains in 1 +- jitter and offsets in +- jitter / 2 (robustness
     to lighting changes between mapping and query); 0 disables. Not applied where frozen
     features are cached (they are of the unjittered image)."""
-    rotation_deg: float = 0.0
+    turn: float = 0.0
     """Each step's images as their cameras would see them turned about their centres by a
-    random rotation of up to this angle: a homography, exact for a pure rotation, so new
-    orientations with real pixels (ACE's rotation augmentation, here in 3D). Patches that
-    leave the source image are not drawn. 0 disables; not applied where frozen features are
-    cached."""
+    random rotation of up to this fraction of the camera's narrower field of view (0.22: 10
+    deg at 45 deg, 4 deg on temple_ring's 18 deg): a homography, exact for a pure rotation,
+    so new orientations with real pixels (ACE's rotation augmentation, in 3D). Patches that
+    leave the source image are not drawn. The largest turn grows linearly from 0 over the
+    first half of the stage: turned views delay the point where the regressor first tells
+    the views of a ring of similar views apart. 0 disables; not applied where frozen
+    features are cached."""
 
 
 @dataclass
@@ -147,16 +150,19 @@ def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
     return res
 
 
-def turn_views(batch_B3HW, K_B33, R_B33, max_deg: float, patch: int, rng: np.random.Generator):
+def turn_views(batch_B3HW, K_B33, R_B33, turn: float, patch: int, rng: np.random.Generator):
     """The images as their cameras would see them turned about their centres by random
-    rotations Q of up to `max_deg` (uniform axis and angle): the pixel u' of the turned view
+    rotations Q of up to `turn` times the narrower field of view (uniform axis and angle,
+    per image): the pixel u' of the turned view
     shows the source pixel K Q K^-1 u'. Returns the turned images (zeros outside the source),
     world_from_cam rotations R Q and which patches (B, N, row-major) lie wholly inside the
     source image."""
     B, _, H, W = batch_B3HW.shape
     axis = rng.normal(size=(B, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    angle = np.deg2rad(rng.uniform(0, max_deg, (B, 1)))
+    k = K_B33.detach().cpu().double().numpy()
+    fov = 2 * np.arctan(np.minimum(W / 2 / k[:, 0, 0], H / 2 / k[:, 1, 1]))
+    angle = rng.uniform(0, 1, (B, 1)) * turn * fov[:, None]
     Q = np.stack([geo.rotation_from_axis_angle(a) for a in axis * angle])
     Q = torch.as_tensor(Q, dtype=K_B33.dtype, device=K_B33.device)
     Hm = K_B33 @ Q @ torch.linalg.inv(K_B33)
@@ -267,9 +273,14 @@ def train(
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
         trainable = None  # patches that may be drawn (None: all)
-        if config.rotation_deg > 0 and cache is None:
+        if config.turn > 0 and cache is None:
             clean, R, trainable = turn_views(
-                clean, K, R, config.rotation_deg, model.config.patch, rng
+                clean,
+                K,
+                R,
+                config.turn * min(1.0, 2 * step / config.steps),
+                model.config.patch,
+                rng,
             )
             batch = clean
         if config.colour_jitter > 0 and cache is None:

@@ -42,8 +42,8 @@ def test_ray_confidence_loss_matches_hand_computation():
     )
 
 
-@pytest.mark.parametrize("rotation_deg", [0.0, 10.0])
-def test_training_cuts_the_ray_loss(tmp_path, rotation_deg):
+@pytest.mark.parametrize("turn", [0.0, 0.25])
+def test_training_cuts_the_ray_loss(tmp_path, turn):
     real = tiny_scene(tmp_path)
     model = training.make_model(real, np.array([0, 3]), TINY, "cpu")
     cfg = training.TrainConfig(
@@ -53,7 +53,7 @@ def test_training_cuts_the_ray_loss(tmp_path, rotation_deg):
         synthetic_per_step=0,
         patches_per_step=256,
         log_every=40,
-        rotation_deg=rotation_deg,
+        turn=turn,
     )
     rows = training.train(model, real, None, cfg, seed=0)
     err = [r["value"] for r in rows if r["metric"] == "dir_err_deg"]
@@ -193,10 +193,11 @@ def test_turned_views_show_what_the_turned_camera_sees():
     img = torch.as_tensor(np.stack([u, v, np.ones_like(u)]))[None]
     K = torch.tensor([[100.0, 0, 47], [0, 110, 36], [0, 0, 1]], dtype=torch.float64)[None]
     R = torch.as_tensor(geo.rotation_from_axis_angle(np.array([0.3, -0.2, 0.5])))[None]
-    out, R2, whole = training.turn_views(img, K, R, 10.0, p, np.random.default_rng(3))
+    out, R2, whole = training.turn_views(img, K, R, 0.25, p, np.random.default_rng(3))
     R, R2, K = R[0].numpy(), R2[0].numpy(), K[0].numpy()
     angle = np.rad2deg(np.arccos((np.trace(R.T @ R2) - 1) / 2))
-    assert 1.0 < angle <= 10.0 and geo.is_rotation(R2)
+    narrow_fov = 2 * np.rad2deg(np.arctan(36 / 110))  # the vertical one: 36.2 deg
+    assert 1.0 < angle <= 0.25 * narrow_fov and geo.is_rotation(R2)
     uv = np.stack([u.ravel(), v.ravel()], 1)
     world = geo.cam_directions(uv, K) @ R2.T
     src = (world @ R) @ K.T
