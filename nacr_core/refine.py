@@ -240,9 +240,8 @@ def verify_points(uv_N2, desc_ND, X_N3, views, ratio: float, max_px: float) -> n
     for v_uv, v_desc, K, R, c in views:
         pairs = ratio_pairs(desc_ND, v_desc, ratio)
         pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
-        ok[pairs[reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px), 0]] = (
-            True
-        )
+        hit = reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px)
+        ok[pairs[hit, 0]] = True
     return ok
 
 

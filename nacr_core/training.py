@@ -152,11 +152,10 @@ def sample_patch_colours(img_B3HW01, b_P, uv_P2, du_S, dv_S):
 
 def turn_views(batch_B3HW, K_B33, R_B33, turn: float, patch: int, rng: np.random.Generator):
     """The images as their cameras would see them turned about their centres by random
-    rotations Q of up to `turn` times the narrower field of view (uniform axis and angle,
-    per image): the pixel u' of the turned view
-    shows the source pixel K Q K^-1 u'. Returns the turned images (zeros outside the source),
-    world_from_cam rotations R Q and which patches (B, N, row-major) lie wholly inside the
-    source image."""
+    rotations Q of up to `turn` times the narrower field of view (uniform axis and angle, per
+    image): the pixel u' of the turned view shows the source pixel K Q K^-1 u'. Returns the
+    turned images (zeros outside the source), world_from_cam rotations R Q and which patches
+    (B, N, row-major) lie wholly inside the source image."""
     B, _, H, W = batch_B3HW.shape
     axis = rng.normal(size=(B, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
@@ -166,13 +165,8 @@ def turn_views(batch_B3HW, K_B33, R_B33, turn: float, patch: int, rng: np.random
     Q = np.stack([geo.rotation_from_axis_angle(a) for a in axis * angle])
     Q = torch.as_tensor(Q, dtype=K_B33.dtype, device=K_B33.device)
     Hm = K_B33 @ Q @ torch.linalg.inv(K_B33)
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=K_B33.dtype, device=K_B33.device) + 0.5,
-        torch.arange(W, dtype=K_B33.dtype, device=K_B33.device) + 0.5,
-        indexing="ij",
-    )
-    uv1 = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)
-    src = torch.einsum("bij,nj->bni", Hm, uv1)
+    uv = torch.as_tensor(geo.patch_centres(W, H, 1), dtype=K_B33.dtype, device=K_B33.device)
+    src = torch.einsum("bij,nj->bni", Hm, torch.cat([uv, torch.ones_like(uv[:, :1])], 1))
     src = src[..., :2] / src[..., 2:].clamp_min(1e-9)  # behind the camera: far outside
     grid = (src / torch.tensor([W, H], dtype=src.dtype, device=src.device) * 2 - 1).reshape(
         B, H, W, 2
@@ -268,31 +262,25 @@ def train(
                 Rs.append(s.R[i])
                 cs.append(s.centres[i])
                 labels.append(label)
-        batch = clean = torch.stack(imgs).to(device)
+        clean = torch.stack(imgs).to(device)
         K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
-        trainable = None  # patches that may be drawn (None: all)
+        trainable = None  # (B, N) patches that may be drawn; None: all
         if config.turn > 0 and cache is None:
-            clean, R, trainable = turn_views(
-                clean,
-                K,
-                R,
-                config.turn * min(1.0, 2 * step / config.steps),
-                model.config.patch,
-                rng,
-            )
-            batch = clean
+            turn = config.turn * min(1.0, 2 * step / config.steps)
+            clean, R, trainable = turn_views(clean, K, R, turn, model.config.patch, rng)
+        batch = clean
         if config.colour_jitter > 0 and cache is None:
             batch = jitter_colours(batch, config.colour_jitter, rng)
         cached = tuple(torch.cat(p) for p in zip(*states)) if cache is not None else None
         x, early, uv = model.features(batch, cached)
         B, N, C = x.shape
         d_gt, m_gt = gt_rays(model, K, R, c, uv)
-        pool = B * N if trainable is None else np.flatnonzero(trainable.cpu().numpy().ravel())
-        n_pool = pool if trainable is None else len(pool)
+        # (drawing from arange(B * N) gives the same patches as drawing from B * N)
+        pool = np.arange(B * N) if trainable is None else np.flatnonzero(trainable.cpu().numpy())
         pick = torch.as_tensor(
-            rng.choice(pool, size=min(config.patches_per_step, n_pool), replace=False),
+            rng.choice(pool, size=min(config.patches_per_step, len(pool)), replace=False),
             device=device,
         )
         b_idx, n_idx = pick // N, pick % N
