@@ -641,7 +641,7 @@ def fit(
         pick = torch.randperm(ho.n, generator=gen)[: config.eval_rays]
         eo, ed, ec, _ = ho.rays(pick.numpy())
         eval_batch = (eo.to(device), ed.to(device), ec.numpy())
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, eps=1e-15)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, eps=1e-15, fused=True)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=0.1 ** (1 / max(config.steps, 1)))
     use_depth = sparse_depth is not None and len(sparse_depth[0]) > 0 and config.depth_weight > 0
     if use_depth:

@@ -17,7 +17,8 @@ PRESETS: dict[str, dict[str, dict]] = {
         # exactly such keypoints with this depth (README: Sparse depth)
         "nerf": {"steps": 2500, "rays_per_batch": 768, "depth_rays": 512, "depth_weight": 1.0},
         "novel_views": {"synthetic_proportion": 0.5},
-        "regressor": {"patch": 8, "width": 96},
+        # the backbone in bfloat16 where the CPU has AMX / AVX512-BF16 (README: bfloat16)
+        "regressor": {"patch": 8, "width": 96, "bf16": True},
         # views turned about their camera centres by up to 0.22 of the field of view (10 deg at
         # 45 deg): new orientations from real pixels (README: Turned views)
         "stage1": {"steps": 2500, "lr": 5e-4, "turn": 0.22},

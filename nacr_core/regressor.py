@@ -42,9 +42,18 @@ class RegressorConfig:
     """Predict ray confidences (False: constant confidence 1, as baseline DIMM)."""
     pos_frequencies: int = 6
     """Fourier frequencies of the image-location feature."""
+    bf16: bool = False
+    """`cnn`: run the backbone under bfloat16 autocast; its tokens, the decoder, the rays and
+    the losses stay float32. Faster on CPUs with AMX or AVX512-BF16 and on CUDA; elsewhere
+    bfloat16 is emulated and slower."""
     global_pool: int = 4
     """`cnn`: the global token sees a global_pool x global_pool grid of pooled features (the
     layout of the view, which orientation depends on); 0 = plain mean pooling."""
+
+
+def bf16_autocast(x: torch.Tensor, enabled: bool):
+    """bfloat16 autocast on x's device where enabled (a no-op context otherwise)."""
+    return torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 class GradReverse(torch.autograd.Function):
@@ -240,7 +249,9 @@ class RayRegressor(nn.Module):
         self.ref_images = images_R3HW.float()
 
     def tokens(self, img_B3HW):
-        return self.backbone(img_B3HW)
+        with bf16_autocast(img_B3HW, self.config.bf16):
+            out = self.backbone(img_B3HW)
+        return tuple(t.float() for t in out)
 
     def _crop(self, img_B3HW):
         """The image cropped to whole patches, and the reference images at that size."""

@@ -234,7 +234,7 @@ def train(
         for p in nerf.parameters():
             p.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=config.lr / 100)
     sets = [(real, config.real_per_step, 1.0)]
     if synthetic is not None and len(synthetic.images) and config.synthetic_per_step:

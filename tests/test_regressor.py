@@ -1,5 +1,7 @@
 """Ray regressor, losses and training."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -110,6 +112,22 @@ def test_saved_model_reloads_to_identical_predictions(tmp_path):
     back = regressor.RayRegressor.load(tmp_path / "r.pt")
     for a, b in zip(model.predict(x), back.predict(x)):
         assert torch.equal(a, b)
+
+
+def test_bf16_backbone_predicts_the_float32_rays(tmp_path):
+    # The same weights with the backbone under bfloat16 autocast: float32 rays within the
+    # rounding of bfloat16 (8-bit mantissa) of the float32 model's.
+    real = tiny_scene(tmp_path, n=2)
+    model = training.make_model(real, np.array([0, 1]), TINY, "cpu").eval()
+    fast = regressor.RayRegressor(dataclasses.replace(TINY, bf16=True))
+    fast.ref_images = model.ref_images
+    fast.load_state_dict(model.state_dict())
+    x = regressor.image_tensor(real.images[0])[None]
+    (d, m, cd, _, _), (d16, m16, cd16, _, _) = model.predict(x), fast.eval().predict(x)
+    assert d16.dtype == m16.dtype == torch.float32
+    angle = torch.rad2deg(torch.acos((d * d16).sum(-1).clamp(-1, 1)))
+    assert 0 < angle.max() < 0.3, angle.max()
+    assert torch.allclose(m16, m, atol=0.005) and torch.allclose(cd16, cd, rtol=1e-3)
 
 
 def test_reference_selection_picks_one_frame_per_pose_cluster():
