@@ -9,6 +9,8 @@ model) and returned in the world frame.
 
 from __future__ import annotations
 
+import functools
+import logging
 import math
 from dataclasses import asdict, dataclass
 
@@ -18,6 +20,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from . import geometry as geo
+
+log = logging.getLogger("nacr")
 
 
 @dataclass(frozen=True)
@@ -53,7 +57,19 @@ class RegressorConfig:
 
 def bf16_autocast(x: torch.Tensor, enabled: bool):
     """bfloat16 autocast on x's device where enabled (a no-op context otherwise)."""
+    if enabled and x.device.type == "cpu":
+        _check_cpu_bf16()
     return torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+@functools.cache
+def _check_cpu_bf16() -> None:
+    native = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    if not any(getattr(torch.cpu, f, lambda: False)() for f in native):
+        log.warning(
+            "regressor bf16 is on, but this CPU has neither AMX nor AVX512-BF16: bfloat16 "
+            "is emulated and slower than float32 here (pass --bf16 false)"
+        )
 
 
 class GradReverse(torch.autograd.Function):

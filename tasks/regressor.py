@@ -70,6 +70,9 @@ class _RegressorStage(ArtifactTask):
     mu = luigi.FloatParameter(default=-1.0, description="rendering-loss weight; <0: preset")
     backbone = luigi.Parameter(default="", description="backbone; empty: preset")
     backbone_weights = luigi.Parameter(default="", description="DA3 checkpoint file (da3)")
+    bf16 = luigi.OptionalBoolParameter(
+        default=None, description="cnn backbone in bfloat16 (true/false); unset: preset"
+    )
     synthetic_proportion = luigi.FloatParameter(
         default=-1.0, description="novel views per mapping frame; <0: preset"
     )
@@ -82,6 +85,7 @@ class _RegressorStage(ArtifactTask):
             confidence=self.confidence,
             backbone=self.backbone or cfg.backbone,
             weights=self.backbone_weights or cfg.weights,
+            bf16=cfg.bf16 if self.bf16 is None else self.bf16,
         )
 
     def stage_config(self, stage: str) -> training.TrainConfig:

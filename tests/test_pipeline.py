@@ -116,6 +116,19 @@ def test_ablation_switch_rekeys_training_only(roots):
     assert base.upstream()["IngestScene"].version() == ablated.upstream()["IngestScene"].version()
 
 
+def test_bf16_switch_reaches_the_regressor_and_rekeys_it(roots):
+    # the tiny preset leaves the backbone in float32; --bf16 true turns it on, re-keying the
+    # training stages and what follows, not the map stages below them
+    base, fast = (
+        pipeline.LocalizeQueries(scene="demo"),
+        pipeline.LocalizeQueries(scene="demo", bf16=True),
+    )
+    s2, s2_fast = base.upstream()["TrainStage2"], fast.upstream()["TrainStage2"]
+    assert (s2.regressor_config().bf16, s2_fast.regressor_config().bf16) == (False, True)
+    assert base.version() != fast.version() and s2.version() != s2_fast.version()
+    assert s2.upstream()["FitNerf"].version() == s2_fast.upstream()["FitNerf"].version()
+
+
 def test_mu_rekeys_stage_two_but_not_stage_one(roots):
     s1, s1_mu0 = pipeline.TrainStage1(scene="demo"), pipeline.TrainStage1(scene="demo", mu=0.0)
     assert s1.version() == s1_mu0.version()  # Stage 1 trains without L_R either way
