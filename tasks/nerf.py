@@ -31,7 +31,8 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 4  # 2: content-aware normalisation; 3: rays made when drawn; 4: sparse depth
+    CODE_VERSION = 5  # 2: content-aware normalisation; 3: rays made when drawn; 4: sparse depth;
+    # 5: fused Adam (the same update, other rounding)
     resources = {"gpu": 1}
 
     def requires(self):
