@@ -20,10 +20,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         # the backbone in bfloat16 where the CPU has AMX / AVX512-BF16 (README: bfloat16)
         "regressor": {"patch": 8, "width": 96, "bf16": True},
         # views turned about their camera centres by up to 0.22 of the field of view (10 deg at
-        # 45 deg): new orientations from real pixels (README: Turned views)
-        "stage1": {"steps": 2500, "lr": 5e-4, "turn": 0.22},
+        # 45 deg): new orientations from real pixels (README: Turned views); each stage ends
+        # with a quarter of unturned steps (README: Turns off for the last quarter)
+        "stage1": {"steps": 2500, "lr": 5e-4, "turn": 0.22, "turn_until": 0.75},
         # The paper's 1e-6 moves nothing in a few hundred CPU steps; 2e-5 does.
-        "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1, "turn": 0.22},
+        "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1, "turn": 0.22, "turn_until": 0.75},
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold); anchor keypoints
         # lifted only where a neighbouring mapping frame confirms the depth (README: Anchor

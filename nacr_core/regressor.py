@@ -321,7 +321,8 @@ class RayRegressor(nn.Module):
             # frozen blocks get no gradient anyway; the trainable last blocks do
             tok = early_BCHW
         else:
-            tok = self.backbone.adapt(early_BCHW.detach())
+            with bf16_autocast(early_BCHW, self.config.bf16):
+                tok = self.backbone.adapt(early_BCHW.detach()).float()
         tok = tok.reshape(-1, tok.shape[-1])[pick_P]
         return self.discriminator(GradReverse.apply(tok))[:, 0]
 

@@ -69,6 +69,9 @@ class TrainConfig:
     first half of the stage: turned views delay the point where the regressor first tells
     the views of a ring of similar views apart. 0 disables; not applied where frozen
     features are cached."""
+    turn_until: float = 1.0
+    """Fraction of the stage after which views are no longer turned (1: turned to the end):
+    the stage ends fitting the views as they are (README: Turns off for the last quarter)."""
 
 
 @dataclass
@@ -267,7 +270,7 @@ def train(
         R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
         c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
         trainable = None  # (B, N) patches that may be drawn; None: all
-        if config.turn > 0 and cache is None:
+        if config.turn > 0 and cache is None and step <= config.turn_until * config.steps:
             turn = config.turn * min(1.0, 2 * step / config.steps)
             clean, R, trainable = turn_views(clean, K, R, turn, model.config.patch, rng)
         batch = clean

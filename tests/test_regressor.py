@@ -64,6 +64,24 @@ def test_training_cuts_the_ray_loss(tmp_path, turn):
     assert training.centre_rays_error(model, real) < err[0] / 2
 
 
+def test_turns_stop_after_turn_until(tmp_path):
+    # turn_until 0: no step is turned, so training is step for step the unturned one; the
+    # same turns to the end of the stage train otherwise
+    real = tiny_scene(tmp_path, n=4)
+    cfg = training.TrainConfig(
+        steps=6, real_per_step=2, synthetic_per_step=0, patches_per_step=64, log_every=2
+    )
+
+    def log(**kw):
+        model = training.make_model(real, np.array([0, 1]), TINY, "cpu")
+        rows = training.train(model, real, None, dataclasses.replace(cfg, **kw), seed=0)
+        return [r["value"] for r in rows if r["metric"] == "loss"]
+
+    plain = log(turn=0.0)
+    assert log(turn=0.25, turn_until=0.0) == plain
+    assert log(turn=0.25) != plain
+
+
 def test_gt_rays_are_plucker_rays_of_the_camera(tmp_path):
     real = tiny_scene(tmp_path, n=2)
     model = training.make_model(real, np.array([0]), TINY, "cpu")
@@ -128,6 +146,16 @@ def test_bf16_backbone_predicts_the_float32_rays(tmp_path):
     angle = torch.rad2deg(torch.acos((d * d16).sum(-1).clamp(-1, 1)))
     assert 0 < angle.max() < 0.3, angle.max()
     assert torch.allclose(m16, m, atol=0.005) and torch.allclose(cd16, cd, rtol=1e-3)
+    # the adversarial branch re-runs the backbone's last blocks: in bfloat16 too, its logits
+    # float32 and within bfloat16's rounding of the float32 model's
+    dtypes = []
+    fast.backbone.last.register_forward_hook(lambda mod, inp, out: dtypes.append(out.dtype))
+    pick = torch.arange(16)
+    with torch.no_grad():
+        logit = model.adversarial_logits(model.features(x)[1], pick)
+        logit16 = fast.adversarial_logits(fast.features(x)[1], pick)
+    assert dtypes == [torch.bfloat16, torch.bfloat16, torch.bfloat16]  # query, refs, adapt
+    assert logit16.dtype == torch.float32 and torch.allclose(logit16, logit, atol=0.02)
 
 
 def test_reference_selection_picks_one_frame_per_pose_cluster():
