@@ -106,13 +106,6 @@ def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndar
     return np.array(good, int).reshape(-1, 2)
 
 
-def match(query_rgb: np.ndarray, render_rgb: np.ndarray, ratio: float, contrast: float = 0.04):
-    """(query uv_N2, render uv_N2) of ratio-test SIFT matches."""
-    (u1, d1), (u2, d2) = features(query_rgb, contrast), features(render_rgb, contrast)
-    pairs = ratio_pairs(d1, d2, ratio)
-    return u1[pairs[:, 0]], u2[pairs[:, 1]]
-
-
 def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):
     import pycolmap
 
@@ -187,12 +180,14 @@ def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
     return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
 
 
-def correspondences(query_rgb, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
-    """2D-3D matches of the query to a source view with known depth (a render at the estimate,
-    or an anchor mapping frame with its rendered depth): SIFT matches whose source keypoint is
-    lifted to 3D. Returns (query uv (M, 2), world points (M, 3), SIFT matches, note)."""
+def correspondences(query_feats, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
+    """2D-3D matches of the query (its `features`) to a source view with known depth (a
+    render at the estimate): ratio-test SIFT matches whose source keypoint is lifted to 3D.
+    Returns (query uv (M, 2), world points (M, 3), SIFT matches, note)."""
     none = np.zeros((0, 2)), np.zeros((0, 3))
-    q_uv, s_uv = match(query_rgb, src_rgb, config.ratio, config.sift_contrast)
+    s_all, s_desc = features(src_rgb, config.sift_contrast)
+    pairs = ratio_pairs(query_feats[1], s_desc, config.ratio)
+    q_uv, s_uv = query_feats[0][pairs[:, 0]], s_all[pairs[:, 1]]
     n = len(q_uv)
     if n < config.min_inliers:
         return *none, n, f"{n} matches (< {config.min_inliers})"
@@ -278,11 +273,12 @@ class AnchorBank:
         idx = list(dict.fromkeys(int(j) for j in [*idx, *retrieved]))  # once each, nearest first
         return [a for a in (self.get(j) for j in idx) if a is not None]
 
-    def retrieve(self, query_rgb) -> list[int]:
-        """The `config.retrieval` mapping frames with the most ratio-test SIFT matches."""
+    def retrieve(self, query_feats) -> list[int]:
+        """The `config.retrieval` mapping frames with the most ratio-test SIFT matches to the
+        query's `features` (at `config.sift_contrast`)."""
         if self.config.retrieval <= 0:
             return []
-        desc = features(query_rgb, self.config.sift_contrast)[1]
+        desc = query_feats[1]
         votes = np.array(
             [
                 len(ratio_pairs(desc, self.features(j)[1], self.config.ratio))
@@ -354,6 +350,7 @@ def refine(
     config: RefineConfig,
     appearance=None,
     anchors: list[Anchor] = (),
+    query_feats=None,
 ) -> Refinement:
     """Render-match-PnP rounds from the estimate. A round's pose replaces the current one
     only when it renders closer to the query (NCC); otherwise refinement stops.
@@ -365,7 +362,8 @@ def refine(
     replaces the estimate when it explains more of its matches than the estimate does
     (`support`): a geometric test, since a weak NeRF's render can correlate better with the
     query at a wrong pose than at the true one (temple_ring at `cpu`: NCC 0.20 at a CRR pose
-    3 deg off, -0.004 at the true pose)."""
+    3 deg off, -0.004 at the true pose). `query_feats`: the query's `features` at
+    `config.sift_contrast`, where the caller has them already."""
     t0 = time.time()
     h, w = query_rgb.shape[:2]
     R, c, inliers = R_wfc_33, centre_3, 0
@@ -373,9 +371,10 @@ def refine(
     score = photometric_score(query_rgb, rgb)
     refined, n_matches, note = False, 0, None
     cands, fixed = [], (np.zeros((0, 2)), np.zeros((0, 3)))
-    q_feats = features(query_rgb, config.sift_contrast) if anchors else None
+    if query_feats is None:
+        query_feats = features(query_rgb, config.sift_contrast)
     for a in anchors:
-        q_uv, X, n = anchor_correspondences(q_feats, a, config.ratio)
+        q_uv, X, n = anchor_correspondences(query_feats, a, config.ratio)
         n_matches = max(n_matches, n)
         Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config)
         if Ra is not None:
@@ -392,7 +391,7 @@ def refine(
             fixed = (np.zeros((0, 2)), np.zeros((0, 3)))
     for _ in range(config.iterations):
         render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
-        q_uv, X, n, why = correspondences(query_rgb, render, depth, acc, K_33, R, c, config)
+        q_uv, X, n, why = correspondences(query_feats, render, depth, acc, K_33, R, c, config)
         n_matches = max(n_matches, n)
         if why:
             note = why
@@ -427,12 +426,13 @@ def refine_query(
     that frame's index or None); (None, None) when there is no estimate and nothing to
     retrieve. From a retrieved start only a refined pose is a pose: the caller must not report
     the start frame's own pose as the query's."""
-    start, found = None, bank.retrieve(query_rgb)
+    feats = features(query_rgb, config.sift_contrast)
+    start, found = None, bank.retrieve(feats)
     if R_wfc_33 is None:
         if not found:
             return None, None
         start = found[0]
         R_wfc_33, centre_3 = bank.R[start], bank.c[start]
     anchors = bank.near(R_wfc_33, centre_3, found)
-    ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors)
+    ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors, feats)
     return ref, start

@@ -144,7 +144,8 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
     near = set(refine.nearest_frames(R0, c0, bank.R, bank.c, bank.scale, 2).tolist())
     true = set(refine.nearest_frames(R, c, bank.R, bank.c, bank.scale, 4).tolist())
     assert not near & true
-    assert set(bank.retrieve(query)) <= true  # retrieval finds them from the image alone
+    feats = refine.features(query, bank.config.sift_contrast)
+    assert set(bank.retrieve(feats)) <= true  # retrieval finds them from the image alone
     cfg0 = refine.RefineConfig(retrieval=0)
     without = refine.refine(renderer, query, K, R0, c0, cfg0, anchors=bank.near(R0, c0))
     assert geo.rotation_error_deg(without.R_world_from_cam_33, R) > 90
@@ -155,7 +156,7 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
         R0,
         c0,
         refine.RefineConfig(),
-        anchors=bank.near(R0, c0, bank.retrieve(query)),
+        anchors=bank.near(R0, c0, bank.retrieve(feats)),
     )
     assert out.refined, out.note
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
