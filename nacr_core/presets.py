@@ -28,8 +28,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold); anchor keypoints
         # lifted only where a neighbouring mapping frame confirms the depth (README: Anchor
-        # verification)
-        "refine": {"max_error_px": 1.0, "anchor_verify_px": 0.5},
+        # verification); the 4 mapping frames nearest the estimate as anchors (README: NPR
+        # anchors)
+        "refine": {"max_error_px": 1.0, "anchor_verify_px": 0.5, "anchors": 4},
     },
     "paper": {
         "ingest": {"long_side": 504},

@@ -41,7 +41,10 @@ class RefineConfig:
     and is not lifted (0: off). Measured at `cpu` (NPR median): fox 0.183 deg / 0.47% without,
     0.112 deg / 0.23% with; temple_ring 2.95 / 8.3% -> 1.46 / 5.3%; demo unchanged."""
     anchors: int = 2
-    """Mapping frames nearest the estimate matched in the first round (0: renders only)."""
+    """Mapping frames nearest the estimate matched in the first round (0: renders only;
+    `cpu`: 4). Measured at `cpu` on the same maps and CRR poses (NPR median rot / trans over
+    scale, 2 -> 4): temple_ring 0.103 deg / 0.17% -> 0.054 / 0.08%, fox 0.044 / 0.105% ->
+    0.044 / 0.114%, demo 0.120 / 0.40% -> 0.106 / 0.32%."""
     retrieval: int = 2
     """Mapping frames with the most SIFT matches to the query, matched as anchors too (0:
     off): they hold where the estimate is too far off for its nearest frames to see what the
