@@ -43,7 +43,7 @@ def test_evaluate_demo_beats_the_nearest_image_baseline(roots, monkeypatch):
     fs = frames(task.upstream_dir("IngestScene"))
     base_rot, base_trans = nearest_image_baseline(fs)
     # the product's poses (CRR + NPR) must beat retrieval; CRR alone does not yet on the demo
-    # (8.4 deg / 0.12 m in the latest bench against the baseline's 8.6 deg / 0.15 m, see the README)
+    # (10.3 deg / 0.14 m in the latest bench, the baseline 8.6 deg / 0.15 m: see the README)
     assert m["npr"]["median_rot_deg"] < base_rot, (m["npr"], base_rot)
     assert m["npr"]["median_trans"] < base_trans, (m["npr"], base_trans)
     assert np.isfinite(m["crr"]["median_rot_deg"]) and m["crr"]["queries"] == len(fs.select("test"))
