@@ -79,7 +79,12 @@ def test_turns_stop_after_turn_until(tmp_path):
 
     plain = log(turn=0.0)
     assert log(turn=0.25, turn_until=0.0) == plain
-    assert log(turn=0.25) != plain
+    full = log(turn=0.25)
+    assert full != plain
+    # until half the stage: steps 1-3 turned as in `full` (the first logged mean is over
+    # steps 1-2, the same), steps 4-6 not (the later means differ)
+    half = log(turn=0.25, turn_until=0.5)
+    assert half[0] == full[0] and half[1] != full[1] and half[2] != full[2]
 
 
 def test_gt_rays_are_plucker_rays_of_the_camera(tmp_path):
