@@ -76,6 +76,16 @@ class _RegressorStage(ArtifactTask):
     synthetic_proportion = luigi.FloatParameter(
         default=-1.0, description="novel views per mapping frame; <0: preset"
     )
+    stage1_steps = luigi.IntParameter(
+        default=-1, description="Stage-1 optimisation steps; <0: preset"
+    )
+
+    def significant_params(self) -> dict:
+        out = super().significant_params()
+        if self.stage1_steps < 0:
+            # at the preset's steps every version stays what it was before this parameter
+            out.pop("stage1_steps")
+        return out
 
     def regressor_config(self) -> regressor.RegressorConfig:
         cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
@@ -94,6 +104,10 @@ class _RegressorStage(ArtifactTask):
         mu = self.mu if self.mu >= 0 else stage2.mu
         if not self.nerf_aug:
             cfg = dataclasses.replace(cfg, synthetic_per_step=0, gamma=0.0)
+        if stage == "stage1" and self.stage1_steps >= 0:
+            if self.stage1_steps == 0:
+                raise ValueError("--stage1-steps must be positive (or < 0: the preset's)")
+            cfg = dataclasses.replace(cfg, steps=self.stage1_steps)
         if stage == "stage2":
             return dataclasses.replace(cfg, mu=mu, steps=0 if self.single_stage else cfg.steps)
         return dataclasses.replace(cfg, mu=mu if self.single_stage else 0.0)
@@ -161,8 +175,8 @@ class TrainStage1(_RegressorStage):
     def requires(self):
         return self.inputs()
 
-    def build(self, out_dir: Path) -> dict:
-        ingest, real, syn = self.data()
+    def initial_model(self, ingest, real) -> regressor.RayRegressor:
+        """The untrained regressor, conditioned on the selected reference views."""
         refs = (
             dc.read_table(
                 self.upstream_dir("SelectReferenceViews") / "references.parquet", dc.REFERENCES
@@ -171,12 +185,16 @@ class TrainStage1(_RegressorStage):
             .to_pylist()
         )
         train_ids = [ingest.frame_ids[i] for i in ingest.select("train")]
-        model = training.make_model(
+        return training.make_model(
             real,
             np.array([train_ids.index(r) for r in refs]),
             self.regressor_config(),
             self.torch_device,
         )
+
+    def build(self, out_dir: Path) -> dict:
+        ingest, real, syn = self.data()
+        model = self.initial_model(ingest, real)
         figures = self.train_and_save(model, real, syn, out_dir)
         return {**figures, "synthetic_views": 0 if syn is None else len(syn.images)}
 

@@ -3,7 +3,8 @@
 import json
 import math
 
-from bench import npr, run
+from bench import fit, npr, run
+from tasks.common import seed_of
 
 
 def test_bench_harness_smoke(tmp_path, monkeypatch):
@@ -59,3 +60,21 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     assert base["median_rot_deg"] == scene["npr_median_rot_deg"]
     assert base["median_trans_rel"] == scene["npr_median_trans_rel"]
     assert json.loads(bare["variant"]) == {"anchors": 0, "retrieval": 0}
+
+    # bench.fit: Stage 1 alone with the preset's settings and TrainStage1's own seed trains
+    # the map's Stage 1 again, so its figures are those of TrainStage1's regressor
+    import pipeline
+
+    with run.roots(tmp_path / "data", tmp_path / "artifacts", "tiny"):
+        seed = seed_of(pipeline.TrainStage1(scene="demo").version())
+    common = ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", "--frames", "5"]
+    (stored,) = fit.main([*common, "--stage", "TrainStage1"])
+    (again,) = fit.main([*common, "--train", "{}", "--seed", str(seed)])
+    (other,) = fit.main([*common, "--train", "{}", "--seed", str(seed + 1)])
+    figures = ["mapping_patch_dir_err_deg", "mapping_rot_deg", "mapping_trans_rel"]
+    figures += ["query_rot_deg", "query_trans_rel"]
+    assert stored["mapping_frames"] == 5 and stored["queries"] == base["queries"]
+    assert [stored[k] for k in figures] == [again[k] for k in figures]
+    # (at this tiny setting every pose may fail; the patch directions' error is a number)
+    assert math.isfinite(stored["mapping_patch_dir_err_deg"])
+    assert stored["mapping_patch_dir_err_deg"] != other["mapping_patch_dir_err_deg"]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import luigi
 import numpy as np
+import pytest
 
 import data_contracts as dc
 import pipeline
@@ -137,6 +138,25 @@ def test_mu_rekeys_stage_two_but_not_stage_one(roots):
     s2, s2_mu0 = pipeline.TrainStage2(scene="demo"), pipeline.TrainStage2(scene="demo", mu=0.0)
     assert s2.version() != s2_mu0.version()
     assert s2.upstream()["TrainStage1"].version() == s2_mu0.upstream()["TrainStage1"].version()
+
+
+def test_stage1_steps_reach_stage_one_and_rekey_from_there(roots):
+    # --stage1-steps on the entry point trains Stage 1 that long (the tiny preset's 20
+    # otherwise); the map stages below keep their versions, and at its default the
+    # parameter leaves every version as it was (not part of the key)
+    short = pipeline.EvaluateScene(scene="demo", stage1_steps=7)
+    s1 = short.requires()["LocalizeQueries"].upstream()["TrainStage2"].upstream()["TrainStage1"]
+    default = pipeline.TrainStage1(scene="demo")
+    assert (s1.stage_config("stage1").steps, default.stage_config("stage1").steps) == (7, 20)
+    assert s1.version() != default.version()
+    assert "stage1_steps" not in default.significant_params()
+    assert pipeline.TrainStage1(scene="demo", stage1_steps=-5).version() == default.version()
+    assert s1.upstream()["FilterViews"].version() == default.upstream()["FilterViews"].version()
+    assert luigi.build([s1], local_scheduler=True, log_level="WARNING")
+    log = dc.read_table(s1.artifact_dir / "train_log.parquet", dc.TRAIN_LOG)
+    assert max(log.column("step").to_pylist()) == 7
+    with pytest.raises(ValueError, match="--stage1-steps must be positive"):
+        pipeline.TrainStage1(scene="demo", stage1_steps=0).version()
 
 
 def test_synthetic_proportion_reaches_the_rendered_views(roots):

@@ -1,0 +1,127 @@
+"""How well a map's regressor fits its own mapping images against how well it localizes the
+queries: CRR (the preset's solver) on up to --frames mapping images spread over the split and
+on every query. A map that is as wrong on its mapping images as on the queries underfits
+(more training helps); one that is right on them and wrong on the queries does not generalise.
+
+    python -m bench.fit [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
+                        [--frames 30] [--stage TrainStage2]
+                        [--train '{"steps": 5000}' ...] [--seed 0]
+
+With no --train: the map's regressor of --stage (under <out>, built where absent).
+Each --train variant (TrainConfig fields over the preset's stage1) trains Stage 1 alone from
+the map's inputs with --seed, so that variants differ only in those fields. Prints JSON lines
+(per scene and variant) and a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import luigi
+import numpy as np
+
+from bench.run import SHARED, data_root_for, roots, table
+from nacr_core import geometry as geo
+from nacr_core import localize, metrics, presets, regressor, training
+
+
+def crr_summary(model, fs, idx, scale: float, config) -> dict:
+    """Median CRR rotation (deg) and translation (fraction of scale) over frames idx."""
+    Rs, cs = [], []
+    for i in idx:
+        loc = localize.localize(
+            model, fs.image(i), fs.K_N33[i], scale, config, np.random.default_rng(0)
+        )
+        Rs.append(loc.R_world_from_cam_33)
+        cs.append(loc.centre_3)
+    err = metrics.pose_errors([fs.frame_ids[i] for i in idx], Rs, cs, fs.R_N33[idx],
+                              fs.centres_N3[idx])  # fmt: skip
+    s = metrics.summarise(err, scale, False, 0.0)
+    return {"rot_deg": s["median_rot_deg"], "trans_rel": s["median_trans_rel"]}
+
+
+def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stage: str):
+    import pipeline
+
+    with roots(data_root_for(scene, out), out / "artifacts", preset):
+        final = {"TrainStage1": pipeline.TrainStage1, "TrainStage2": pipeline.TrainStage2}[stage](
+            scene=scene
+        )
+        stage1 = pipeline.TrainStage1(scene=scene)
+        wanted = [final] if variants is None else list(stage1.requires().values())
+        if not luigi.build(wanted, local_scheduler=True, log_level="WARNING"):
+            raise RuntimeError(f"could not build the map of {scene}")
+        fs, real, syn = stage1.data()
+        train, test = np.array(fs.select("train")), np.array(fs.select("test"))
+        spread = train[np.linspace(0, len(train) - 1, min(n_frames, len(train))).astype(int)]
+        scale = geo.scene_scale(fs.centres_N3[train])
+        cfg = presets.resolve(preset, "localize", localize.LocalizeConfig)
+        base = presets.resolve(preset, "stage1", training.TrainConfig)
+        rows = []
+        for overrides in variants or [None]:
+            t0 = time.time()
+            if overrides is None:
+                model = regressor.RayRegressor.load(final.artifact_dir / "regressor.pt")
+                label, dir_err = f"map ({stage})", None
+            else:
+                model = stage1.initial_model(fs, real)
+                log = training.train(
+                    model, real, syn, dataclasses.replace(base, **overrides), seed=seed,
+                    progress=lambda msg: print(f"  {scene}: {msg}", file=sys.stderr, flush=True),
+                )  # fmt: skip
+                label = f"stage1 {json.dumps(overrides, sort_keys=True)} seed {seed}"
+                dir_err = [r["value"] for r in log if r["metric"] == "dir_err_deg"][-1]
+            mapping = crr_summary(model, fs, spread, scale, cfg)
+            patch_err = training.centre_rays_error(model, training.images_from(fs, spread))
+            queries = crr_summary(model, fs, test, scale, cfg)
+            rows.append(
+                {
+                    "bench": "fit",
+                    "scene": scene,
+                    "variant": label,
+                    "seconds": round(time.time() - t0, 1),
+                    "final_dir_err_deg": dir_err,
+                    "mapping_frames": len(spread),
+                    "mapping_patch_dir_err_deg": patch_err,
+                    "mapping_rot_deg": mapping["rot_deg"],
+                    "mapping_trans_rel": mapping["trans_rel"],
+                    "queries": len(test),
+                    "query_rot_deg": queries["rot_deg"],
+                    "query_trans_rel": queries["trans_rel"],
+                }
+            )
+            print(json.dumps(rows[-1]), flush=True)
+        return rows
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", default="bench-artifacts", type=Path, help="bench.run's --out")
+    ap.add_argument("--scenes", nargs="+", default=["demo", "fox", "temple_ring"])
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--frames", type=int, default=30, help="mapping images evaluated")
+    ap.add_argument("--train", action="append", type=json.loads, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stage", default="TrainStage2", choices=["TrainStage1", "TrainStage2"])
+    args = ap.parse_args(argv)
+    rows = []
+    for scene in args.scenes:
+        if scene != "demo" and not (SHARED / scene).is_dir():
+            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
+            continue
+        rows += run_scene(
+            scene, args.preset, args.out, args.train, args.seed, args.frames, args.stage
+        )
+    keys = ["scene", "variant", "mapping_rot_deg", "mapping_trans_rel", "query_rot_deg",
+            "query_trans_rel", "seconds"]  # fmt: skip
+    print("\n" + table(rows, keys))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
