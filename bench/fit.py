@@ -15,7 +15,6 @@ the map's inputs with --seed, so that variants differ only in those fields. Prin
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -25,7 +24,7 @@ from pathlib import Path
 import luigi
 import numpy as np
 
-from bench.run import SHARED, data_root_for, roots, table
+from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import geometry as geo
 from nacr_core import localize, metrics, presets, regressor, training
 
@@ -100,20 +99,14 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
 
 
 def main(argv=None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--out", default="bench-artifacts", type=Path, help="bench.run's --out")
-    ap.add_argument("--scenes", nargs="+", default=["demo", "fox", "temple_ring"])
-    ap.add_argument("--preset", default="cpu")
+    ap = scene_parser(__doc__)
     ap.add_argument("--frames", type=int, default=30, help="mapping images evaluated")
     ap.add_argument("--train", action="append", type=json.loads, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stage", default="TrainStage2", choices=["TrainStage1", "TrainStage2"])
     args = ap.parse_args(argv)
     rows = []
-    for scene in args.scenes:
-        if scene != "demo" and not (SHARED / scene).is_dir():
-            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
-            continue
+    for scene in present(args.scenes):
         rows += run_scene(
             scene, args.preset, args.out, args.train, args.seed, args.frames, args.stage
         )

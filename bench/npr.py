@@ -11,15 +11,13 @@ A variant is a JSON object of RefineConfig fields over the preset's; none given:
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import luigi
 
-from bench.run import SHARED, data_root_for, roots, table
+from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import geometry as geo
 from nacr_core import metrics, nerf, presets, refine
 from tasks.common import frames
@@ -74,17 +72,11 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
 
 
 def main(argv=None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--out", default="bench-artifacts", type=Path, help="bench.run's --out")
-    ap.add_argument("--scenes", nargs="+", default=["demo", "fox", "temple_ring"])
-    ap.add_argument("--preset", default="cpu")
+    ap = scene_parser(__doc__)
     ap.add_argument("--variant", action="append", type=json.loads, default=None)
     args = ap.parse_args(argv)
     rows = []
-    for scene in args.scenes:
-        if scene != "demo" and not (SHARED / scene).is_dir():
-            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
-            continue
+    for scene in present(args.scenes):
         dirs = map_dirs(scene, args.preset, args.out)
         for overrides in args.variant or [{}]:
             rows.append(run_variant(scene, dirs, args.preset, overrides))

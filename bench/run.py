@@ -213,11 +213,25 @@ def table(rows: list[dict], keys: list[str]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+def scene_parser(doc: str) -> argparse.ArgumentParser:
+    """The benches' common options: --scenes, --preset, --out."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--scenes", nargs="+", default=["demo", "fox", "temple_ring"])
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--out", default="bench-artifacts", type=Path)
+    ap.add_argument("--out", default="bench-artifacts", type=Path, help="artifacts under OUT")
+    return ap
+
+
+def present(scenes: list[str]) -> list[str]:
+    """The scenes that can run here: the demo, and the real scenes found under SHARED."""
+    for scene in scenes:
+        if scene != "demo" and not (SHARED / scene).is_dir():
+            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
+    return [s for s in scenes if s == "demo" or (SHARED / s).is_dir()]
+
+
+def main(argv=None) -> list[dict]:
+    ap = scene_parser(__doc__)
     ap.add_argument("--ablations", action="store_true", help="the component table, per scene")
     ap.add_argument("--scaling", action="store_true", help="demo with 1x, 2x, 4x frames")
     ap.add_argument(
@@ -228,10 +242,7 @@ def main(argv=None) -> list[dict]:
     )
     args = ap.parse_args(argv)
     rows = [run_solver()]
-    for scene in args.scenes:
-        if scene != "demo" and not (SHARED / scene).is_dir():
-            print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
-            continue
+    for scene in present(args.scenes):
         if not args.skip_scene_rows:
             row = run_scene(scene, args.preset, args.out)
             row.update(run_classical(scene, args.preset, args.out))

@@ -78,3 +78,12 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     # (at this tiny setting every pose may fail; the patch directions' error is a number)
     assert math.isfinite(stored["mapping_patch_dir_err_deg"])
     assert stored["mapping_patch_dir_err_deg"] != other["mapping_patch_dir_err_deg"]
+
+
+def test_benches_skip_absent_scenes_and_say_so(tmp_path, monkeypatch, capsys):
+    (tmp_path / "fox").mkdir()
+    monkeypatch.setattr(run, "SHARED", tmp_path)
+    assert run.present(["demo", "fox", "temple_ring"]) == ["demo", "fox"]
+    assert (
+        capsys.readouterr().err == f"skipping temple_ring: {tmp_path / 'temple_ring'} is absent\n"
+    )
