@@ -8,6 +8,7 @@ Written in ACE layout, so the ordinary reader ingests it. Deterministic from the
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -154,10 +155,21 @@ def generated_with(root: Path, config: DemoConfig) -> bool:
 
 def generate(root: Path, config: DemoConfig) -> Path:
     """Write the demo scene in ACE layout under `root` (atomically) and return it. A demo
-    generated there with another config (e.g. another preset's size) is replaced."""
+    generated there with another config (e.g. another preset's size) is replaced. Concurrent
+    callers (two pipeline runs starting at once) generate it once: the others wait on a lock
+    beside `root` and then find it in place."""
     root = Path(root)
     if generated_with(root, config):
         return root
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with open(root.with_name(f".{root.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes or the holder dies
+        if not generated_with(root, config):
+            _generate(root, config)
+    return root
+
+
+def _generate(root: Path, config: DemoConfig) -> None:
     if (root / "demo.json").is_file():
         log.info("demo: %s holds another config's scene; regenerating it", root)
     rng = np.random.default_rng(config.seed + 1)
@@ -204,18 +216,12 @@ def generate(root: Path, config: DemoConfig) -> Path:
                 np.savetxt(tmp / split / "calibration" / f"{stem}.calibration.txt", K)
             log.info("demo: rendered %s/%s (%d frames)", split, seq, len(traj))
         (tmp / "demo.json").write_text(json.dumps(asdict(config), indent=2))
-        root.parent.mkdir(parents=True, exist_ok=True)
         if root.is_dir():
             os.rename(root, old)  # the other config's scene, removed once ours is in place
-        try:
-            os.rename(tmp, root)
-        except OSError:  # a concurrent generator won the race
-            if not generated_with(root, config):
-                raise
+        os.rename(tmp, root)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(old, ignore_errors=True)
-    return root
 
 
 class AnalyticRenderer:

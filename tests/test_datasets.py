@@ -1,6 +1,10 @@
 """Every reader on tiny fixtures with known poses, the real scenes, bad input, the demo."""
 
+import fcntl
 import json
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -315,7 +319,41 @@ def test_demo_with_another_config_is_regenerated(tmp_path):
     assert len(scene.split("train")) == 10 and {(f.width, f.height) for f in scene.frames} == {
         (40, 30)
     }
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo"]  # nothing left aside
+    # nothing left aside but the (empty) generation lock
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".demo.lock", "demo"]
+
+
+def test_concurrent_demo_generators_render_the_scene_once(tmp_path):
+    # Two pipeline runs starting at once both find no demo. With the lock held here, both
+    # generators start and wait; once it is released, one renders the scene and the other
+    # finds it in place (before, the second moved the first's finished scene aside while
+    # the first run was reading it).
+    code = (
+        "import logging, sys; from pathlib import Path; from nacr_core import demo; "
+        "logging.basicConfig(level=logging.INFO); "
+        "demo.generate(Path(sys.argv[1]), demo.DemoConfig(width=32, height=24, "
+        "frames_per_sequence=3, query_frames=2))"
+    )
+    root = tmp_path / "demo"
+    with open(tmp_path / ".demo.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", code, str(root)],
+                cwd=Path(__file__).parents[1],
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for _ in range(2)
+        ]
+        time.sleep(3)  # both past their imports, waiting on the lock
+        assert [p.poll() for p in procs] == [None, None] and not root.exists()
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    logs = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], logs
+    assert sum("demo: rendered test/seq9" in log for log in logs) == 1, logs
+    assert len(datasets.load_scene(root).split("train")) == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".demo.lock", "demo"]
 
 
 def _query_folder(d: Path, lines: str, names=("a.png", "b.png"), size=(80, 60)) -> Path:
