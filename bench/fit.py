@@ -48,9 +48,7 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
     import pipeline
 
     with roots(data_root_for(scene, out), out / "artifacts", preset):
-        final = {"TrainStage1": pipeline.TrainStage1, "TrainStage2": pipeline.TrainStage2}[stage](
-            scene=scene
-        )
+        final = getattr(pipeline, stage)(scene=scene)  # TrainStage1 or TrainStage2
         stage1 = pipeline.TrainStage1(scene=scene)
         wanted = [final] if variants is None else list(stage1.requires().values())
         if not luigi.build(wanted, local_scheduler=True, log_level="WARNING"):

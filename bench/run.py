@@ -224,10 +224,13 @@ def scene_parser(doc: str) -> argparse.ArgumentParser:
 
 def present(scenes: list[str]) -> list[str]:
     """The scenes that can run here: the demo, and the real scenes found under SHARED."""
+    out = []
     for scene in scenes:
-        if scene != "demo" and not (SHARED / scene).is_dir():
+        if scene == "demo" or (SHARED / scene).is_dir():
+            out.append(scene)
+        else:
             print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)
-    return [s for s in scenes if s == "demo" or (SHARED / s).is_dir()]
+    return out
 
 
 def main(argv=None) -> list[dict]:

@@ -81,10 +81,11 @@ class _RegressorStage(ArtifactTask):
     )
 
     def significant_params(self) -> dict:
+        # the steps reach TrainStage1's version through its resolved config and every later
+        # stage's through that upstream version: the raw parameter keys nothing (so versions
+        # at the preset's steps are what they were before the parameter existed)
         out = super().significant_params()
-        if self.stage1_steps < 0:
-            # at the preset's steps every version stays what it was before this parameter
-            out.pop("stage1_steps")
+        out.pop("stage1_steps")
         return out
 
     def regressor_config(self) -> regressor.RegressorConfig:
