@@ -30,7 +30,8 @@ from nacr_core import localize, metrics, presets, regressor, training
 
 
 def crr_summary(model, fs, idx, scale: float, config) -> dict:
-    """Median CRR rotation (deg) and translation (fraction of scale) over frames idx."""
+    """Median CRR rotation (deg), translation and its part along the viewing axis (fractions
+    of scale) over frames idx."""
     Rs, cs = [], []
     for i in idx:
         loc = localize.localize(
@@ -41,7 +42,7 @@ def crr_summary(model, fs, idx, scale: float, config) -> dict:
     err = metrics.pose_errors([fs.frame_ids[i] for i in idx], Rs, cs, fs.R_N33[idx],
                               fs.centres_N3[idx])  # fmt: skip
     s = metrics.summarise(err, scale, False, 0.0)
-    return {"rot_deg": s["median_rot_deg"], "trans_rel": s["median_trans_rel"]}
+    return {k: s[f"median_{k}"] for k in ("rot_deg", "trans_rel", "trans_along_rel")}
 
 
 def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stage: str):
@@ -87,9 +88,11 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
                     "mapping_patch_dir_err_deg": patch_err,
                     "mapping_rot_deg": mapping["rot_deg"],
                     "mapping_trans_rel": mapping["trans_rel"],
+                    "mapping_trans_along_rel": mapping["trans_along_rel"],
                     "queries": len(test),
                     "query_rot_deg": queries["rot_deg"],
                     "query_trans_rel": queries["trans_rel"],
+                    "query_trans_along_rel": queries["trans_along_rel"],
                 }
             )
             print(json.dumps(rows[-1]), flush=True)

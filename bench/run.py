@@ -36,6 +36,7 @@ METRIC_KEYS = (
     "median_rot_deg",
     "median_trans",
     "median_trans_rel",
+    "median_trans_along_rel",
     "recall_2pct_2deg",
     "recall_5pct_5deg",
     "seconds_per_query",

@@ -154,7 +154,7 @@ ERRORS = Contract(
             pa.field("frame_id", pa.string(), nullable=False),
             pa.field("method", pa.string(), nullable=False),
             pa.field("status", pa.string(), nullable=False),
-            *_f64("rot_deg", "trans", "trans_rel", nullable=True),
+            *_f64("rot_deg", "trans", "trans_rel", "trans_along", nullable=True),
         ]
     ),
     enums={"method": METHODS, "status": POSE_STATUS},

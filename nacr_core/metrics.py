@@ -20,18 +20,24 @@ class PoseErrors:
     """Rotation error per query, degrees (NaN for a failed query)."""
     trans: np.ndarray
     """Centre distance per query, scene units (NaN for a failed query)."""
+    trans_along: np.ndarray | None = None
+    """The part of that distance along the query's true viewing axis, scene units: the
+    centre's depth error. Rays of a narrow field of view fix it worst (README: Translation
+    along the viewing axis)."""
 
 
 def pose_errors(frame_ids, R_est, c_est, R_gt, c_gt) -> PoseErrors:
-    rot, tr = [], []
+    rot, tr, along = [], [], []
     for Re, ce, Rg, cg in zip(R_est, c_est, R_gt, c_gt):
         if Re is None or ce is None:
             rot.append(np.nan)
             tr.append(np.nan)
+            along.append(np.nan)
         else:
             rot.append(geo.rotation_error_deg(Re, Rg))
             tr.append(geo.translation_error(ce, cg))
-    return PoseErrors(list(frame_ids), np.array(rot), np.array(tr))
+            along.append(abs(float((np.asarray(ce) - cg) @ np.asarray(Rg)[:, 2])))
+    return PoseErrors(list(frame_ids), np.array(rot), np.array(tr), np.array(along))
 
 
 def summarise(err: PoseErrors, scale: float, metric: bool, seconds_per_query: float) -> dict:
@@ -39,6 +45,8 @@ def summarise(err: PoseErrors, scale: float, metric: bool, seconds_per_query: fl
     rot = np.where(np.isfinite(err.rot_deg), err.rot_deg, np.inf)
     tr = np.where(np.isfinite(err.trans), err.trans, np.inf)
     rel = tr / scale
+    along = err.trans_along if err.trans_along is not None else np.full(len(tr), np.nan)
+    along_rel = np.where(np.isfinite(err.rot_deg), along, np.inf) / scale
 
     def recall(t_lim, r_lim, values):
         return float(np.mean((values <= t_lim) & (rot <= r_lim))) if len(rot) else 0.0
@@ -48,6 +56,7 @@ def summarise(err: PoseErrors, scale: float, metric: bool, seconds_per_query: fl
         "median_rot_deg": float(np.median(rot)) if len(rot) else None,
         "median_trans": float(np.median(tr)) if len(tr) else None,
         "median_trans_rel": float(np.median(rel)) if len(rel) else None,
+        "median_trans_along_rel": float(np.median(along_rel)) if len(rel) else None,
         "recall_2pct_2deg": recall(0.02, 2, rel),
         "recall_5pct_5deg": recall(0.05, 5, rel),
         "seconds_per_query": float(seconds_per_query),

@@ -10,8 +10,9 @@ from dataclasses import fields
 
 PRESETS: dict[str, dict[str, dict]] = {
     "cpu": {
-        # the regressor sees 192 px images; the NeRF and NPR 384 px ones (see nerf_long_side)
-        "ingest": {"long_side": 192, "nerf_long_side": 384},
+        # the regressor sees 128 px images (README: Regressor at 128 px); the NeRF and NPR
+        # 384 px ones (see nerf_long_side)
+        "ingest": {"long_side": 128, "nerf_long_side": 384},
         "demo": {"width": 192, "height": 144},
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
         # exactly such keypoints with this depth (README: Sparse depth)
@@ -22,9 +23,24 @@ PRESETS: dict[str, dict[str, dict]] = {
         # views turned about their camera centres by up to 0.22 of the field of view (10 deg at
         # 45 deg): new orientations from real pixels (README: Turned views); each stage ends
         # with a quarter of unturned steps (README: Turns off for the last quarter)
-        "stage1": {"steps": 2500, "lr": 5e-4, "turn": 0.22, "turn_until": 0.75},
+        # at 128 px and 512 patches a step, 4400 steps take the time that 2500 took at 192 px
+        # and 1024 patches, and fit 1.7-3.6x closer (README: Regressor at 128 px)
+        "stage1": {
+            "steps": 4400,
+            "lr": 5e-4,
+            "patches_per_step": 512,
+            "turn": 0.22,
+            "turn_until": 0.75,
+        },
         # The paper's 1e-6 moves nothing in a few hundred CPU steps; 2e-5 does.
-        "stage2": {"steps": 300, "lr": 2e-5, "mu": 0.1, "turn": 0.22, "turn_until": 0.75},
+        "stage2": {
+            "steps": 300,
+            "lr": 2e-5,
+            "mu": 0.1,
+            "patches_per_step": 512,
+            "turn": 0.22,
+            "turn_until": 0.75,
+        },
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold); anchor keypoints
         # lifted only where a neighbouring mapping frame confirms the depth (README: Anchor

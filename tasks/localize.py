@@ -96,7 +96,7 @@ class _Queries:
 class LocalizeQueries(_Queries, _RegressorStage):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2  # 2: the translation error along the viewing axis
     STAGE = "stage2"
     resources = {}
 
@@ -242,7 +242,7 @@ class RefinePoses(_Queries, _RegressorStage):
 class EvaluateScene(_RegressorStage):
     """Errors of CRR and CRR + NPR against the ground truth, metrics.json and report.html."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2  # 2: the translation error along the viewing axis
     STAGE = "stage2"
     resources = {}
 
@@ -278,6 +278,7 @@ class EvaluateScene(_RegressorStage):
                     ("rot_deg", e.rot_deg[j]),
                     ("trans", e.trans[j]),
                     ("trans_rel", e.trans[j] / scale),
+                    ("trans_along", e.trans_along[j]),
                 ):
                     cols[k].append(None if not np.isfinite(v) else float(v))
         dc.write_table(cols, dc.ERRORS, out_dir / "errors.parquet")

@@ -19,6 +19,8 @@ def test_summary_matches_hand_computation():
     assert np.isclose(s["median_rot_deg"], 4.5)
     assert np.isclose(s["median_trans"], 0.12)
     assert np.isclose(s["median_trans_rel"], 0.06)
+    # along the true viewing axis (z): 0, 0, 0.2, inf -> 0.1, / 2
+    assert np.isclose(s["median_trans_along_rel"], 0.05)
     assert s["recall_5cm_5deg"] == 0.5  # a and b
     assert s["recall_10cm_5deg"] == 0.5
     assert s["recall_50cm_5deg"] == 0.5  # c fails the 5 deg bound
@@ -26,6 +28,17 @@ def test_summary_matches_hand_computation():
     assert s["recall_5pct_5deg"] == 0.5
     assert s["queries"] == 4 and s["seconds_per_query"] == 0.5
     assert "recall_5cm_5deg" not in metrics.summarise(e, 2.0, False, 0.5)
+
+
+def test_translation_along_the_viewing_axis_follows_the_true_camera():
+    # the true camera turned 90 deg about x looks along world -y
+    R_gt = geo.rotation_from_axis_angle([np.pi / 2, 0, 0])
+    assert np.allclose(R_gt[:, 2], [0, -1, 0])
+    c_gt = np.array([1.0, 2.0, 3.0])
+    c_est = [c_gt + [0.3, 0.0, 0.4], c_gt + [0.0, 0.5, 0.0], c_gt + [0.0, -0.2, 0.1]]
+    e = metrics.pose_errors(["a", "b", "c"], [R_gt] * 3, c_est, [R_gt] * 3, [c_gt] * 3)
+    assert np.allclose(e.trans, [0.5, 0.5, np.hypot(0.2, 0.1)])
+    assert np.allclose(e.trans_along, [0.0, 0.5, 0.2])
 
 
 def test_report_is_written_and_names_every_query(tmp_path):

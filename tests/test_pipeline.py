@@ -31,6 +31,7 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
             "median_rot_deg",
             "median_trans",
             "median_trans_rel",
+            "median_trans_along_rel",
             "recall_2pct_2deg",
             "recall_5pct_5deg",
             "recall_5cm_5deg",
