@@ -46,7 +46,7 @@ def summarise(err: PoseErrors, scale: float, metric: bool, seconds_per_query: fl
     tr = np.where(np.isfinite(err.trans), err.trans, np.inf)
     rel = tr / scale
     along = err.trans_along if err.trans_along is not None else np.full(len(tr), np.nan)
-    along_rel = np.where(np.isfinite(err.rot_deg), along, np.inf) / scale
+    along_rel = np.where(np.isfinite(along), along, np.inf) / scale
 
     def recall(t_lim, r_lim, values):
         return float(np.mean((values <= t_lim) & (rot <= r_lim))) if len(rot) else 0.0
