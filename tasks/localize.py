@@ -96,7 +96,7 @@ class _Queries:
 class LocalizeQueries(_Queries, _RegressorStage):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
-    CODE_VERSION = 2  # 2: the translation error along the viewing axis
+    CODE_VERSION = 1
     STAGE = "stage2"
     resources = {}
 
