@@ -22,8 +22,8 @@ class PoseErrors:
     """Centre distance per query, scene units (NaN for a failed query)."""
     trans_along: np.ndarray | None = None
     """The part of that distance along the query's true viewing axis, scene units: the
-    centre's depth error. Rays of a narrow field of view fix it worst (README: Translation
-    along the viewing axis)."""
+    centre's depth error. Rays of a narrow field of view fix it worst (docs/EXPERIMENTS.md:
+    Translation along the viewing axis)."""
 
 
 def pose_errors(frame_ids, R_est, c_est, R_gt, c_gt) -> PoseErrors:

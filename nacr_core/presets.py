@@ -8,23 +8,24 @@ from __future__ import annotations
 
 from dataclasses import fields
 
+# The `cpu` comments name the section of docs/EXPERIMENTS.md with each setting's measurement.
 PRESETS: dict[str, dict[str, dict]] = {
     "cpu": {
-        # the regressor sees 128 px images (README: Regressor at 128 px); the NeRF and NPR
-        # 384 px ones (see nerf_long_side)
+        # the regressor sees 128 px images (Regressor at 128 px); the NeRF and NPR 384 px
+        # ones (Two resolutions)
         "ingest": {"long_side": 128, "nerf_long_side": 384},
         "demo": {"width": 192, "height": 144},
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
-        # exactly such keypoints with this depth (README: Sparse depth)
+        # exactly such keypoints with this depth (Sparse depth)
         "nerf": {"steps": 2500, "rays_per_batch": 768, "depth_rays": 512, "depth_weight": 1.0},
         "novel_views": {"synthetic_proportion": 0.5},
-        # the backbone in bfloat16 where the CPU has AMX / AVX512-BF16 (README: bfloat16)
+        # the backbone in bfloat16 where the CPU has AMX / AVX512-BF16 (bfloat16)
         "regressor": {"patch": 8, "width": 96, "bf16": True},
         # views turned about their camera centres by up to 0.22 of the field of view (10 deg at
-        # 45 deg): new orientations from real pixels (README: Turned views); each stage ends
-        # with a quarter of unturned steps (README: Turns off for the last quarter)
+        # 45 deg): new orientations from real pixels (Turned views); each stage ends with a
+        # quarter of unturned steps (Turns off for the last quarter)
         # at 128 px and 512 patches a step, 4400 steps take the time that 2500 took at 192 px
-        # and 1024 patches, and fit 1.7-3.6x closer (README: Regressor at 128 px)
+        # and 1024 patches, and fit 1.7-3.6x closer (Regressor at 128 px)
         "stage1": {
             "steps": 4400,
             "lr": 5e-4,
@@ -42,10 +43,9 @@ PRESETS: dict[str, dict[str, dict]] = {
             "turn_until": 0.75,
         },
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
-        # reprojects 1-4 px wrong and pulls the pose (README: NPR threshold); anchor keypoints
-        # lifted only where a neighbouring mapping frame confirms the depth (README: Anchor
-        # verification); the 4 mapping frames nearest the estimate as anchors (README: NPR
-        # anchors)
+        # reprojects 1-4 px wrong and pulls the pose (NPR threshold); anchor keypoints lifted
+        # only where a neighbouring mapping frame confirms the depth (Anchor verification);
+        # the 4 mapping frames nearest the estimate as anchors (NPR anchors)
         "refine": {"max_error_px": 1.0, "anchor_verify_px": 0.5, "anchors": 4},
     },
     "paper": {

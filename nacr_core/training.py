@@ -71,7 +71,8 @@ class TrainConfig:
     features are cached."""
     turn_until: float = 1.0
     """Fraction of the stage after which views are no longer turned (1: turned to the end):
-    the stage ends fitting the views as they are (README: Turns off for the last quarter)."""
+    the stage ends fitting the views as they are (docs/EXPERIMENTS.md: Turns off for the last
+    quarter)."""
 
 
 @dataclass
