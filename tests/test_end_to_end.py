@@ -42,7 +42,7 @@ def test_evaluate_demo_beats_the_nearest_image_baseline(roots, monkeypatch):
     m = json.loads((task.artifact_dir / "metrics.json").read_text())
     fs = frames(task.upstream_dir("IngestScene"))
     base_rot, base_trans = nearest_image_baseline(fs)
-    # the product's poses (CRR + NPR) must beat retrieval; CRR alone only just does on the demo
+    # the product's poses (CRR + NPR) must beat retrieval; CRR alone now does too on the demo
     # (6.5 deg / 0.115 m in the latest bench, the baseline 8.6 deg / 0.15 m: see the README)
     assert m["npr"]["median_rot_deg"] < base_rot, (m["npr"], base_rot)
     assert m["npr"]["median_trans"] < base_trans, (m["npr"], base_trans)
