@@ -2,6 +2,8 @@
 queries: CRR (the preset's solver) on up to --frames mapping images spread over the split and
 on every query. A map that is as wrong on its mapping images as on the queries underfits
 (more training helps); one that is right on them and wrong on the queries does not generalise.
+Beside them, `nearest_*`: the queries' errors had each been given the mapping pose nearest its
+true pose (a perfect retrieval); CRR near those figures only recognises mapping views.
 
     python -m bench.fit [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
                         [--frames 30] [--stage TrainStage2]
@@ -26,7 +28,7 @@ import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import geometry as geo
-from nacr_core import localize, metrics, presets, regressor, training
+from nacr_core import localize, metrics, presets, refine, regressor, training
 
 
 def crr_summary(model, fs, idx, scale: float, config) -> dict:
@@ -39,10 +41,28 @@ def crr_summary(model, fs, idx, scale: float, config) -> dict:
         )
         Rs.append(loc.R_world_from_cam_33)
         cs.append(loc.centre_3)
+    return pose_summary(fs, idx, Rs, cs, scale)
+
+
+def pose_summary(fs, idx, Rs, cs, scale: float) -> dict:
+    """Median rotation (deg), translation and its part along the viewing axis (fractions of
+    scale) of poses Rs, cs against frames idx's true poses."""
     err = metrics.pose_errors([fs.frame_ids[i] for i in idx], Rs, cs, fs.R_N33[idx],
                               fs.centres_N3[idx])  # fmt: skip
     s = metrics.summarise(err, scale, False, 0.0)
     return {k: s[f"median_{k}"] for k in ("rot_deg", "trans_rel", "trans_along_rel")}
+
+
+def nearest_pose_summary(fs, train, test, scale: float) -> dict:
+    """The queries' errors had each been given the mapping pose nearest its true pose (centre
+    distance over the scale plus viewing angle, as NPR's anchors): what a perfect image
+    retrieval would reach. A regressor no better than this only recognises mapping views."""
+    near = [
+        train[refine.nearest_frames(fs.R_N33[i], fs.centres_N3[i], fs.R_N33[train],
+                                    fs.centres_N3[train], scale, 1)[0]]
+        for i in test
+    ]  # fmt: skip
+    return pose_summary(fs, test, fs.R_N33[near], fs.centres_N3[near], scale)
 
 
 def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stage: str):
@@ -60,6 +80,7 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
         scale = geo.scene_scale(fs.centres_N3[train])
         cfg = presets.resolve(preset, "localize", localize.LocalizeConfig)
         base = presets.resolve(preset, "stage1", training.TrainConfig)
+        nearest = nearest_pose_summary(fs, train, test, scale)
         rows = []
         for overrides in variants or [None]:
             t0 = time.time()
@@ -93,6 +114,8 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
                     "query_rot_deg": queries["rot_deg"],
                     "query_trans_rel": queries["trans_rel"],
                     "query_trans_along_rel": queries["trans_along_rel"],
+                    "nearest_rot_deg": nearest["rot_deg"],
+                    "nearest_trans_rel": nearest["trans_rel"],
                 }
             )
             print(json.dumps(rows[-1]), flush=True)
@@ -112,7 +135,7 @@ def main(argv=None) -> list[dict]:
             scene, args.preset, args.out, args.train, args.seed, args.frames, args.stage
         )
     keys = ["scene", "variant", "mapping_rot_deg", "mapping_trans_rel", "query_rot_deg",
-            "query_trans_rel", "seconds"]  # fmt: skip
+            "query_trans_rel", "nearest_rot_deg", "nearest_trans_rel", "seconds"]  # fmt: skip
     print("\n" + table(rows, keys))
     return rows
 

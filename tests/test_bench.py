@@ -75,6 +75,10 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     figures += ["query_rot_deg", "query_trans_rel"]
     assert stored["mapping_frames"] == 5 and stored["queries"] == base["queries"]
     assert [stored[k] for k in figures] == [again[k] for k in figures]
+    # the nearest mapping pose's error depends on the poses alone
+    near = ["nearest_rot_deg", "nearest_trans_rel"]
+    assert [stored[k] for k in near] == [other[k] for k in near]
+    assert all(math.isfinite(stored[k]) and stored[k] > 0 for k in near)
     # (at this tiny setting every pose may fail; the patch directions' error is a number)
     assert math.isfinite(stored["mapping_patch_dir_err_deg"])
     assert stored["mapping_patch_dir_err_deg"] != other["mapping_patch_dir_err_deg"]
@@ -87,3 +91,28 @@ def test_benches_skip_absent_scenes_and_say_so(tmp_path, monkeypatch, capsys):
     assert (
         capsys.readouterr().err == f"skipping temple_ring: {tmp_path / 'temple_ring'} is absent\n"
     )
+
+
+def test_nearest_pose_summary_is_the_error_of_the_nearest_mapping_pose():
+    """Queries made from mapping poses by a known turn and shift: a perfect retrieval returns
+    those mapping poses, so its medians are the turn and the shift (over the scale)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from nacr_core import geometry as geo
+
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    centres = np.stack([np.cos(ang), np.sin(ang), np.zeros(12)], 1)  # scale 1 (radius)
+    R = np.stack([geo.rotation_from_axis_angle([0, 0, a]) for a in ang])
+    turns = np.deg2rad([1.0, 2.0, 3.0])
+    shifts = [0.01, 0.02, 0.03]
+    qR = [R[j] @ geo.rotation_from_axis_angle([t, 0, 0]) for j, t in zip((0, 4, 8), turns)]
+    qc = [centres[j] + [0, 0, s] for j, s in zip((0, 4, 8), shifts)]
+    fs = SimpleNamespace(
+        frame_ids=[f"f{i}" for i in range(15)],
+        R_N33=np.concatenate([R, qR]),
+        centres_N3=np.concatenate([centres, qc]),
+    )
+    s = fit.nearest_pose_summary(fs, np.arange(12), np.arange(12, 15), 1.0)
+    assert np.isclose(s["rot_deg"], 2.0) and np.isclose(s["trans_rel"], 0.02)
