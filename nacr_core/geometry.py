@@ -104,6 +104,15 @@ def rotation_from_axis_angle(axis_angle_3: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * k @ k
 
 
+def axis_angle_from_rotation(R_33: np.ndarray) -> np.ndarray:
+    """3x3 rotation -> rotation vector (radians, angle in [0, pi]); inverse of Rodrigues."""
+    w, *v = quat_from_rotation(R_33).reshape(4)
+    n = np.linalg.norm(v)
+    if n < 1e-12:
+        return np.zeros(3)
+    return np.asarray(v) / n * 2 * np.arctan2(n, w)
+
+
 def skew(v_3: np.ndarray) -> np.ndarray:
     x, y, z = v_3
     return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]], dtype=np.float64)

@@ -32,6 +32,20 @@ class NovelViewConfig:
     """Delta_r as a fraction of the largest rotation of a mapping view from the mean."""
     appearance_range: tuple[float, float] = (-0.5, 1.5)
     """lambda range for codes e_i + lambda (e_j - e_i): interpolation and extrapolation."""
+    placement: str = "perturbed"
+    """`perturbed`: the paper's rule (a mapping pose moved and turned within the bounds above).
+    `between`: a random point between a mapping pose and one of its `neighbours` nearest
+    (centre along the segment, rotation along the geodesic), then moved by up to
+    `between_translation` of the extent and turned by up to `between_rotation_deg`: views
+    where queries near the capture are, not turned away from it (docs/EXPERIMENTS.md: Scene
+    coordinates, seed ensembles and views between mapping poses)."""
+    neighbours: int = 4
+    """`between`: the partner is one of this many mapping poses nearest (centre distance over
+    the scene scale plus the angle / 45 deg)."""
+    between_translation: float = 0.03
+    """`between`: largest extra move, as a fraction of the largest extent of the centres."""
+    between_rotation_deg: float = 3.0
+    """`between`: largest extra turn, degrees."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +80,28 @@ def sample_pose(rng: np.random.Generator, R_N33, centres_N3, b: PerturbationBoun
     return i, R, c
 
 
+def sample_between(rng: np.random.Generator, R_N33, centres_N3, config: NovelViewConfig):
+    """(source index, R_world_from_cam, centre) of one pose between neighbouring mapping
+    poses (NovelViewConfig.placement `between`)."""
+    i = int(rng.integers(len(R_N33)))
+    angle = np.array([geo.rotation_error_deg(R, R_N33[i]) for R in R_N33])
+    dist = np.linalg.norm(centres_N3 - centres_N3[i], axis=1) / max(
+        geo.scene_scale(centres_N3), 1e-9
+    )
+    dist = dist + angle / 45.0
+    dist[i] = np.inf
+    j = int(rng.choice(np.argsort(dist)[: max(1, min(config.neighbours, len(R_N33) - 1))]))
+    t = rng.uniform(0, 1)
+    R = R_N33[i] @ geo.rotation_from_axis_angle(
+        geo.axis_angle_from_rotation(R_N33[i].T @ R_N33[j]) * t
+    )
+    c = (1 - t) * centres_N3[i] + t * centres_N3[j]
+    extent = (centres_N3.max(0) - centres_N3.min(0)).max()
+    turn = PerturbationBounds(config.between_translation * extent, config.between_rotation_deg)
+    _, R, c = sample_pose(rng, R[None], c[None], turn)
+    return i, R, c
+
+
 def sample_appearance(
     rng: np.random.Generator, embeddings_NA: np.ndarray, config: NovelViewConfig
 ) -> np.ndarray:
@@ -85,10 +121,17 @@ def render_candidates(
     rng: np.random.Generator,
 ):
     """Yield (source index, K, R, centre, appearance code, rgb uint8) for `count` new views."""
+    if config.placement not in ("perturbed", "between"):
+        raise ValueError(
+            f"novel view placement {config.placement!r}: expected 'perturbed' or 'between'"
+        )
     b = bounds(R_N33, centres_N3, config)
     emb = model.appearance.weight.detach().cpu().numpy()
     for _ in range(count):
-        i, R, c = sample_pose(rng, R_N33, centres_N3, b)
+        if config.placement == "between" and len(R_N33) > 1:
+            i, R, c = sample_between(rng, R_N33, centres_N3, config)
+        else:
+            i, R, c = sample_pose(rng, R_N33, centres_N3, b)
         code = sample_appearance(rng, emb, config)
         w, h = (int(x) for x in sizes_N2[i])
         rgb, _, _ = model.render_image(

@@ -18,7 +18,10 @@ PRESETS: dict[str, dict[str, dict]] = {
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
         # exactly such keypoints with this depth (Sparse depth)
         "nerf": {"steps": 2500, "rays_per_batch": 768, "depth_rays": 512, "depth_weight": 1.0},
-        "novel_views": {"synthetic_proportion": 0.5},
+        # novel views between neighbouring mapping poses, not turned away from the capture
+        # as the paper's rule turns them (Scene coordinates, seed ensembles and views between
+        # mapping poses)
+        "novel_views": {"synthetic_proportion": 0.5, "placement": "between"},
         # the backbone in bfloat16 where the CPU has AMX / AVX512-BF16 (bfloat16)
         "regressor": {"patch": 8, "width": 96, "bf16": True},
         # views turned about their camera centres by up to 0.22 of the field of view (10 deg at

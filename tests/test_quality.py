@@ -70,3 +70,45 @@ def test_effective_threshold():
     assert novel_views.effective_threshold(cfg, [60] * 10) == pytest.approx(60)
     strict = quality.QualityConfig(adapt_to_real=False)
     assert novel_views.effective_threshold(strict, [60] * 10) == 50
+
+
+def test_views_between_lie_on_the_segment_and_the_geodesic():
+    """With no extra move or turn, a `between` pose of two mapping poses has its centre on
+    the segment joining theirs and its rotation on the geodesic: its angles to the two sum to
+    the angle between them, in the same proportion as the centre's distances."""
+    rng = np.random.default_rng(1)
+    R = np.array([geo.rotation_from_axis_angle(v) for v in ([0.1, 0.2, 0], [0.5, -0.4, 0.9])])
+    c = np.array([[0.0, 0, 0], [1.0, 2, 2]])
+    cfg = novel_views.NovelViewConfig(
+        placement="between", between_translation=0.0, between_rotation_deg=0.0
+    )
+    whole = geo.rotation_error_deg(R[0], R[1])
+    for _ in range(50):
+        i, Rn, cn = novel_views.sample_between(rng, R, c, cfg)
+        t = np.linalg.norm(cn - c[i]) / 3.0  # fraction of the way to the other pose
+        assert np.linalg.norm(cn - c[i]) + np.linalg.norm(cn - c[1 - i]) == pytest.approx(3.0)
+        assert geo.rotation_error_deg(Rn, R[i]) == pytest.approx(t * whole, abs=1e-6)
+        assert geo.rotation_error_deg(Rn, R[1 - i]) == pytest.approx((1 - t) * whole, abs=1e-6)
+    # the extra move and turn stay within their bounds (here on a pose's own neighbours)
+    cfg = novel_views.NovelViewConfig(placement="between", neighbours=1)
+    R3 = np.concatenate([R, R[:1]])
+    c3 = np.concatenate([c, c[:1] + 0.01])  # pose 2 is pose 0's nearest, and the reverse
+    extent = (c3.max(0) - c3.min(0)).max()
+    for _ in range(200):
+        i, Rn, cn = novel_views.sample_between(rng, R3, c3, cfg)
+        if i == 1:
+            continue
+        seg = c3[2] - c3[0]
+        off = cn - c3[0]
+        t = np.clip(off @ seg / (seg @ seg), 0, 1)
+        assert np.linalg.norm(off - t * seg) <= cfg.between_translation * extent + 1e-9
+        assert geo.rotation_error_deg(Rn, R3[0]) <= cfg.between_rotation_deg + 1e-6
+
+
+def test_axis_angle_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        axis = rng.normal(size=3)
+        v = axis / np.linalg.norm(axis) * rng.uniform(0, np.pi - 1e-3)
+        assert np.allclose(geo.axis_angle_from_rotation(geo.rotation_from_axis_angle(v)), v)
+    assert np.allclose(geo.axis_angle_from_rotation(np.eye(3)), 0)
