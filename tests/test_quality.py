@@ -112,3 +112,11 @@ def test_axis_angle_round_trip():
         v = axis / np.linalg.norm(axis) * rng.uniform(0, np.pi - 1e-3)
         assert np.allclose(geo.axis_angle_from_rotation(geo.rotation_from_axis_angle(v)), v)
     assert np.allclose(geo.axis_angle_from_rotation(np.eye(3)), 0)
+
+
+def test_unknown_view_placement_is_refused():
+    cfg = novel_views.NovelViewConfig(placement="around")
+    R, c = np.stack([np.eye(3)] * 2), np.zeros((2, 3))
+    gen = novel_views.render_candidates(None, R, R, c, np.ones((2, 2)), 1, cfg, None)
+    with pytest.raises(ValueError, match="'around'"):
+        next(gen)
