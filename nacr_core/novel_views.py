@@ -5,7 +5,8 @@ the mapping poses; a novel pose is a random mapping pose perturbed by delta_t in
 and delta_r in (0, Delta_r). Here both are magnitudes: Delta_t = translation_scale x the largest
 per-axis extent of the mapping centres, Delta_r = rotation_scale x the largest angle of a mapping
 rotation from their mean; delta_t is a random direction with length U(0, Delta_t), delta_r a
-random axis with angle U(0, Delta_r), applied in the camera frame.
+random axis with angle U(0, Delta_r), applied in the camera frame. `placement` `between` (the
+`cpu` preset's) puts each view between neighbouring mapping poses instead (`sample_between`).
 """
 
 from __future__ import annotations
