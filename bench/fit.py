@@ -4,10 +4,13 @@ on every query. A map that is as wrong on its mapping images as on the queries u
 (more training helps); one that is right on them and wrong on the queries does not generalise.
 Beside them, `nearest_*`: the queries' errors had each been given the mapping pose nearest its
 true pose (a perfect retrieval); CRR near those figures only recognises mapping views.
+`--probe` (the demo only, whose room renders exactly): CRR on views from the evaluated mapping
+poses moved and turned by known amounts, and how much of the move and turn it follows.
 
     python -m bench.fit [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
                         [--frames 30] [--stage TrainStage2]
                         [--train '{"steps": 5000}' ...] [--seed 0]
+                        [--probe '{"move": 0.2, "turn": 0}' ...]
 
 With no --train: the map's regressor of --stage (under <out>, built where absent).
 Each --train variant (TrainConfig fields over the preset's stage1) trains Stage 1 alone from
@@ -27,8 +30,8 @@ import luigi
 import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
+from nacr_core import demo, localize, metrics, presets, refine, regressor, training
 from nacr_core import geometry as geo
-from nacr_core import localize, metrics, presets, refine, regressor, training
 
 
 def crr_summary(model, fs, idx, scale: float, config) -> dict:
@@ -65,7 +68,50 @@ def nearest_pose_summary(fs, train, test, scale: float) -> dict:
     return pose_summary(fs, test, fs.R_N33[near], fs.centres_N3[near], scale)
 
 
-def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stage: str):
+def followed(est_3, source_3, true_3) -> float:
+    """How much of the step from source to true an estimate took: its projection onto the
+    step over the step's length (1: all of it, 0: it stayed at the source)."""
+    step = np.asarray(true_3) - source_3
+    return float((np.asarray(est_3) - source_3) @ step / (step @ step))
+
+
+def probe_summary(model, fs, idx, scale: float, config, demo_config, move: float, turn: float,
+                  seed: int = 0) -> dict:  # fmt: skip
+    """CRR on exact views of the demo room from mapping poses idx moved by `move` (a fraction
+    of the scale) in random directions and turned by `turn` degrees about random axes: the
+    medians of the errors against those poses, and of how much of the move and of the turn
+    the estimates followed (`followed`; a turn as its axis-angle vector in the camera frame).
+    A regressor that only recognises mapping views follows neither (0)."""
+    rng = np.random.default_rng(seed)
+    err_R, err_c, f_move, f_turn, failed = [], [], [], [], 0
+    for i in idx:
+        axis, direction = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
+        w_turn = axis * np.deg2rad(turn)
+        R = fs.R_N33[i] @ geo.rotation_from_axis_angle(w_turn)
+        c = fs.centres_N3[i] + direction * move * scale
+        img = demo.view(demo_config, R, c, fs.image(i).shape[1::-1])
+        loc = localize.localize(model, img, fs.K_N33[i], scale, config, np.random.default_rng(0))
+        if loc.centre_3 is None:
+            failed += 1
+            continue
+        err_R.append(geo.rotation_error_deg(loc.R_world_from_cam_33, R))
+        err_c.append(np.linalg.norm(loc.centre_3 - c) / scale)
+        if move > 0:
+            f_move.append(followed(loc.centre_3, fs.centres_N3[i], c))
+        if turn > 0:
+            w_est = geo.axis_angle_from_rotation(fs.R_N33[i].T @ loc.R_world_from_cam_33)
+            f_turn.append(followed(w_est, np.zeros(3), w_turn))
+
+    def median(x):
+        return float(np.median(x)) if x else None
+
+    return {"probe_move": move, "probe_turn_deg": turn, "probes": len(idx), "failed": failed,
+            "rot_deg": median(err_R), "trans_rel": median(err_c),
+            "move_followed": median(f_move), "turn_followed": median(f_turn)}  # fmt: skip
+
+
+def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stage: str,
+              probes=()):  # fmt: skip
     import pipeline
 
     with roots(data_root_for(scene, out), out / "artifacts", preset):
@@ -119,6 +165,14 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
                 }
             )
             print(json.dumps(rows[-1]), flush=True)
+            demo_config = demo.config_of(data_root_for(scene, out) / scene)
+            if probes and demo_config is None:
+                print(f"--probe: {scene} is not the demo room; no probes", file=sys.stderr)
+            for p in probes if demo_config else ():
+                pr = probe_summary(model, fs, spread, scale, cfg, demo_config, p.get("move", 0.0),
+                                   p.get("turn", 0.0), seed)  # fmt: skip
+                rows.append({"bench": "fit-probe", "scene": scene, "variant": label, **pr})
+                print(json.dumps(rows[-1]), flush=True)
         return rows
 
 
@@ -128,15 +182,23 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--train", action="append", type=json.loads, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stage", default="TrainStage2", choices=["TrainStage1", "TrainStage2"])
+    probe_help = 'demo only: e.g. \'{"move": 0.2, "turn": 0}\' (see probe_summary)'
+    ap.add_argument("--probe", action="append", type=json.loads, default=[], help=probe_help)
     args = ap.parse_args(argv)
     rows = []
     for scene in present(args.scenes):
         rows += run_scene(
-            scene, args.preset, args.out, args.train, args.seed, args.frames, args.stage
-        )
+            scene, args.preset, args.out, args.train, args.seed, args.frames, args.stage,
+            args.probe,
+        )  # fmt: skip
     keys = ["scene", "variant", "mapping_rot_deg", "mapping_trans_rel", "query_rot_deg",
             "query_trans_rel", "nearest_rot_deg", "nearest_trans_rel", "seconds"]  # fmt: skip
-    print("\n" + table(rows, keys))
+    print("\n" + table([r for r in rows if r["bench"] == "fit"], keys))
+    probe_rows = [r for r in rows if r["bench"] == "fit-probe"]
+    if probe_rows:
+        keys = ["scene", "variant", "probe_move", "probe_turn_deg", "rot_deg", "trans_rel",
+                "move_followed", "turn_followed", "failed"]  # fmt: skip
+        print("\n" + table(probe_rows, keys))
     return rows
 
 

@@ -147,6 +147,25 @@ def intrinsics(config: DemoConfig) -> np.ndarray:
     return geo.intrinsics_matrix(f, f, config.width / 2, config.height / 2)
 
 
+def view(config: DemoConfig, R_wfc_33, centre_3, size_wh=None, gain_3=(1.0, 1.0, 1.0)):
+    """uint8 RGB of the room from any pose, as the scene's files hold its frames (rendered at
+    the generated size and rounded). `size_wh`: then shrunk as ingest shrinks a frame to its
+    working size (area interpolation): the exact image of a pose the capture lacks, to probe
+    a regressor with (`bench.fit --probe`)."""
+    img = render(intrinsics(config), R_wfc_33, centre_3, config.width, config.height,
+                 config.seed, gain_3)  # fmt: skip
+    img = (img * 255).round().astype(np.uint8)
+    if size_wh is None or tuple(size_wh) == (config.width, config.height):
+        return img
+    return cv2.resize(img, tuple(int(x) for x in size_wh), interpolation=cv2.INTER_AREA)
+
+
+def config_of(root: Path) -> DemoConfig | None:
+    """The config the demo scene under `root` was generated with (None: not a demo scene)."""
+    f = Path(root) / "demo.json"
+    return DemoConfig(**json.loads(f.read_text())) if f.is_file() else None
+
+
 def generated_with(root: Path, config: DemoConfig) -> bool:
     """Whether `root` holds the demo scene generated with `config`."""
     f = Path(root) / "demo.json"
@@ -206,11 +225,10 @@ def _generate(root: Path, config: DemoConfig) -> None:
     try:
         for split, seq, traj, gain in seqs:
             for i, (R, c) in enumerate(traj):
-                img = render(K, R, c, config.width, config.height, config.seed, gain)
                 stem = f"{seq}-frame-{i:06d}"
                 cv2.imwrite(
                     str(tmp / split / "rgb" / f"{stem}.color.png"),
-                    cv2.cvtColor((img * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR),
+                    cv2.cvtColor(view(config, R, c, gain_3=gain), cv2.COLOR_RGB2BGR),
                 )
                 np.savetxt(tmp / split / "poses" / f"{stem}.pose.txt", geo.make_4x4(R, c))
                 np.savetxt(tmp / split / "calibration" / f"{stem}.calibration.txt", K)

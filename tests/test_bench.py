@@ -116,3 +116,59 @@ def test_nearest_pose_summary_is_the_error_of_the_nearest_mapping_pose():
     )
     s = fit.nearest_pose_summary(fs, np.arange(12), np.arange(12, 15), 1.0)
     assert np.isclose(s["rot_deg"], 2.0) and np.isclose(s["trans_rel"], 0.02)
+
+
+def test_followed_is_the_share_of_the_step_taken():
+    import numpy as np
+
+    src, true = np.zeros(3), np.array([2.0, 0.0, 0.0])
+    assert fit.followed(src, src, true) == 0.0
+    assert fit.followed(true, src, true) == 1.0
+    # half way along, whatever the estimate does across the step
+    assert fit.followed([1.0, 5.0, -3.0], src, true) == 0.5
+
+
+def test_probe_summary_of_an_oracle_and_of_a_regressor_that_stays_at_the_source(monkeypatch):
+    """With localize replaced by one that returns the probe's own pose, the errors are 0 and
+    all of the move and turn is followed; by one that returns the unmoved mapping pose, the
+    errors are the move (over the scale) and the turn, and nothing is followed."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from nacr_core import demo
+    from nacr_core import geometry as geo
+
+    ang = np.linspace(0, 2 * np.pi, 6, endpoint=False)
+    R = np.stack([geo.rotation_from_axis_angle([0, 0, a]) for a in ang])
+    fs = SimpleNamespace(
+        R_N33=R,
+        centres_N3=np.stack([np.cos(ang), np.sin(ang), np.zeros(6)], 1),
+        K_N33=np.stack([np.eye(3)] * 6),
+        image=lambda i: np.zeros((6, 8, 3), np.uint8),
+    )
+    shown = []
+    monkeypatch.setattr(demo, "view", lambda cfg, R, c, size: shown.append((R, c)) or size)
+
+    def run(answer):
+        def localize(model, img, K, scale, config, rng):
+            assert tuple(img) == (8, 6)  # probed at the frame's working size
+            R_, c_ = answer()
+            return SimpleNamespace(R_world_from_cam_33=R_, centre_3=c_)
+
+        monkeypatch.setattr(fit.localize, "localize", localize)
+        return fit.probe_summary(None, fs, np.arange(6), 2.0, None, None, 0.1, 4.0)
+
+    oracle = run(lambda: shown[-1])
+    assert oracle["failed"] == 0 and oracle["probes"] == 6
+    assert np.isclose(oracle["rot_deg"], 0, atol=1e-5) and np.isclose(oracle["trans_rel"], 0)
+    assert np.isclose(oracle["move_followed"], 1) and np.isclose(oracle["turn_followed"], 1)
+    sources = iter(range(6))
+
+    def at_source():
+        i = next(sources)
+        return fs.R_N33[i], fs.centres_N3[i]
+
+    stay = run(at_source)
+    assert np.isclose(stay["rot_deg"], 4.0) and np.isclose(stay["trans_rel"], 0.1)
+    assert np.isclose(stay["move_followed"], 0) and np.isclose(stay["turn_followed"], 0)

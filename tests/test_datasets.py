@@ -430,3 +430,18 @@ def test_bad_query_folder_names_the_file_and_the_problem(tmp_path, lines, names,
         datasets.read_query_folder(d)
     with pytest.raises(datasets.SceneError, match="does not exist"):
         datasets.read_query_folder(tmp_path / "nowhere")
+
+
+def test_demo_view_is_the_frame_as_stored_and_as_ingested(tmp_path):
+    """demo.view at a frame's pose reproduces its image file and, shrunk, its working image."""
+    cfg = demo.DemoConfig(width=48, height=36, frames_per_sequence=3, query_frames=2)
+    root = demo.generate(tmp_path / "demo", cfg)
+    assert demo.config_of(root) == cfg and demo.config_of(tmp_path) is None
+    scene = datasets.load_scene(root)
+    f = scene.frames[0]
+    assert np.array_equal(demo.view(cfg, f.R_world_from_cam_33, f.centre_3), datasets.load_image(f))
+    small, _ = datasets.working_image(f, 32)
+    view = demo.view(cfg, f.R_world_from_cam_33, f.centre_3, small.shape[1::-1])
+    assert np.array_equal(view, small)
+    moved = demo.view(cfg, f.R_world_from_cam_33, f.centre_3 + [0.1, 0, 0], small.shape[1::-1])
+    assert not np.array_equal(moved, small)
