@@ -127,6 +127,9 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
         cfg = presets.resolve(preset, "localize", localize.LocalizeConfig)
         base = presets.resolve(preset, "stage1", training.TrainConfig)
         nearest = nearest_pose_summary(fs, train, test, scale)
+        demo_config = demo.config_of(data_root_for(scene, out) / scene)
+        if probes and demo_config is None:
+            print(f"--probe: {scene} is not the demo room; no probes", file=sys.stderr)
         rows = []
         for overrides in variants or [None]:
             t0 = time.time()
@@ -165,9 +168,6 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
                 }
             )
             print(json.dumps(rows[-1]), flush=True)
-            demo_config = demo.config_of(data_root_for(scene, out) / scene)
-            if probes and demo_config is None:
-                print(f"--probe: {scene} is not the demo room; no probes", file=sys.stderr)
             for p in probes if demo_config else ():
                 pr = probe_summary(model, fs, spread, scale, cfg, demo_config, p.get("move", 0.0),
                                    p.get("turn", 0.0), seed)  # fmt: skip
