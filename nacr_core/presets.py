@@ -22,8 +22,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         # as the paper's rule turns them (Scene coordinates, seed ensembles and views between
         # mapping poses)
         "novel_views": {"synthetic_proportion": 0.5, "placement": "between"},
-        # the backbone in bfloat16 where the CPU has AMX / AVX512-BF16 (bfloat16)
-        "regressor": {"patch": 8, "width": 96, "bf16": True},
+        # the backbone in bfloat16 where the device runs it natively (AMX / AVX512-BF16 or
+        # CUDA), float32 elsewhere, where emulated bfloat16 is 10x slower (bfloat16)
+        "regressor": {"patch": 8, "width": 96, "bf16": "auto"},
         # views turned about their camera centres by up to 0.22 of the field of view (10 deg at
         # 45 deg): new orientations from real pixels (Turned views); each stage ends with a
         # quarter of unturned steps (Turns off for the last quarter)

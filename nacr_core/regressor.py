@@ -46,10 +46,12 @@ class RegressorConfig:
     """Predict ray confidences (False: constant confidence 1, as baseline DIMM)."""
     pos_frequencies: int = 6
     """Fourier frequencies of the image-location feature."""
-    bf16: bool = False
+    bf16: bool | str = False
     """`cnn`: run the backbone under bfloat16 autocast; its tokens, the decoder, the rays and
     the losses stay float32. Faster on CPUs with AMX or AVX512-BF16 and on CUDA; elsewhere
-    bfloat16 is emulated and slower."""
+    bfloat16 is emulated and slower. `"auto"`: on where the device runs it natively
+    (`native_bf16`); the training stages resolve it to True or False before they build a
+    model, so versions and stored models hold what actually ran."""
     global_pool: int = 4
     """`cnn`: the global token sees a global_pool x global_pool grid of pooled features (the
     layout of the view, which orientation depends on); 0 = plain mean pooling."""
@@ -62,10 +64,19 @@ def bf16_autocast(x: torch.Tensor, enabled: bool):
     return torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
+def native_bf16(device: str) -> bool:
+    """Whether `device` runs bfloat16 natively: CUDA with bfloat16 support, or a CPU with AMX
+    or AVX512-BF16. Elsewhere it is emulated: a `cpu` Stage-1 step takes 1.0 s in bfloat16
+    against 0.1 s in float32 on a 2-core AVX2 EPYC (docs/EXPERIMENTS.md: bfloat16)."""
+    if torch.device(device).type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    native = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(getattr(torch.cpu, f, lambda: False)() for f in native)
+
+
 @functools.cache
 def _check_cpu_bf16() -> None:
-    native = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
-    if not any(getattr(torch.cpu, f, lambda: False)() for f in native):
+    if not native_bf16("cpu"):
         log.warning(
             "regressor bf16 is on, but this CPU has neither AMX nor AVX512-BF16: bfloat16 "
             "is emulated and slower than float32 here (pass --bf16 false)"
@@ -245,6 +256,11 @@ class RayRegressor(nn.Module):
         backbone_state: dict | None = None,
     ):
         super().__init__()
+        if not isinstance(config.bf16, bool):
+            raise ValueError(
+                f"regressor bf16 {config.bf16!r}: a model needs True or False "
+                "(resolve 'auto' with native_bf16(device) first)"
+            )
         self.config = config
         D = config.width
         if config.backbone == "cnn":

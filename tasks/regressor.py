@@ -71,7 +71,9 @@ class _RegressorStage(ArtifactTask):
     backbone = luigi.Parameter(default="", description="backbone; empty: preset")
     backbone_weights = luigi.Parameter(default="", description="DA3 checkpoint file (da3)")
     bf16 = luigi.OptionalBoolParameter(
-        default=None, description="cnn backbone in bfloat16 (true/false); unset: preset"
+        default=None,
+        description="cnn backbone in bfloat16 (true/false); unset: the preset's "
+        "(cpu: where the device runs bfloat16 natively)",
     )
     synthetic_proportion = luigi.FloatParameter(
         default=-1.0, description="novel views per mapping frame; <0: preset"
@@ -90,13 +92,16 @@ class _RegressorStage(ArtifactTask):
 
     def regressor_config(self) -> regressor.RegressorConfig:
         cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
+        bf16 = cfg.bf16 if self.bf16 is None else self.bf16
+        if bf16 == "auto":  # what this device runs natively: part of the version
+            bf16 = regressor.native_bf16(self.torch_device)
         return dataclasses.replace(
             cfg,
             references=cfg.references if self.reference_views else 0,
             confidence=self.confidence,
             backbone=self.backbone or cfg.backbone,
             weights=self.backbone_weights or cfg.weights,
-            bf16=cfg.bf16 if self.bf16 is None else self.bf16,
+            bf16=bf16,
         )
 
     def stage_config(self, stage: str) -> training.TrainConfig:

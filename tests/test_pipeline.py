@@ -131,6 +131,29 @@ def test_bf16_switch_reaches_the_regressor_and_rekeys_it(roots):
     assert s2.upstream()["FitNerf"].version() == s2_fast.upstream()["FitNerf"].version()
 
 
+def test_bf16_auto_resolves_to_what_the_device_runs_natively(roots, monkeypatch):
+    # "auto" (the cpu preset's) becomes True or False in the config, and so in the version,
+    # by what the device runs natively; --bf16 overrides it either way
+    from nacr_core import presets, regressor
+
+    assert presets.PRESETS["cpu"]["regressor"]["bf16"] == "auto"
+    assert pipeline.TrainStage1(scene="demo", preset="cpu").regressor_config().bf16 in (
+        True,
+        False,
+    )
+    monkeypatch.setitem(presets.PRESETS["tiny"]["regressor"], "bf16", "auto")
+    seen = {}
+    for native in (True, False):
+        monkeypatch.setattr(regressor, "native_bf16", lambda device, native=native: native)
+        luigi.task_register.Register.clear_instance_cache()
+        s1 = pipeline.TrainStage1(scene="demo")
+        seen[native] = (s1.regressor_config().bf16, s1.version())
+        forced = pipeline.TrainStage1(scene="demo", bf16=not native).regressor_config().bf16
+        assert forced is (not native)
+    assert seen[True][0] is True and seen[False][0] is False
+    assert seen[True][1] != seen[False][1]
+
+
 def test_mu_rekeys_stage_two_but_not_stage_one(roots):
     s1, s1_mu0 = pipeline.TrainStage1(scene="demo"), pipeline.TrainStage1(scene="demo", mu=0.0)
     assert s1.version() == s1_mu0.version()  # Stage 1 trains without L_R either way

@@ -137,6 +137,11 @@ def test_saved_model_reloads_to_identical_predictions(tmp_path):
         assert torch.equal(a, b)
 
 
+def test_unresolved_bf16_auto_is_refused():
+    with pytest.raises(ValueError, match="bf16 'auto'.*native_bf16"):
+        regressor.RayRegressor(dataclasses.replace(TINY, bf16="auto"))
+
+
 def test_bf16_backbone_predicts_the_float32_rays(tmp_path):
     # The same weights with the backbone under bfloat16 autocast: float32 rays within the
     # rounding of bfloat16 (8-bit mantissa) of the float32 model's.
