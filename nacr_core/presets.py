@@ -50,7 +50,12 @@ PRESETS: dict[str, dict[str, dict]] = {
         # reprojects 1-4 px wrong and pulls the pose (NPR threshold); anchor keypoints lifted
         # only where a neighbouring mapping frame confirms the depth (Anchor verification);
         # the 4 mapping frames nearest the estimate as anchors (NPR anchors)
-        "refine": {"max_error_px": 1.0, "anchor_verify_px": 0.5, "anchors": 4},
+        "refine": {
+            "max_error_px": 1.0,
+            "anchor_verify_px": 0.5,
+            "anchors": 4,
+            "anchor_triangulate": 0.1,
+        },
     },
     "paper": {
         "ingest": {"long_side": 504},

@@ -69,6 +69,15 @@ class RefineConfig:
     0.045 / 0.07% -> 0.035 / 0.11%; demo 0.131 / 0.41% -> 0.112 / 0.39% -> 0.161 / 0.53%."""
     anchor_verify_frames: int = 2
     """Mapping frames that verify an anchor's keypoints (at least 1 is used)."""
+    anchor_triangulate: float = 0.0
+    """> 0: move each verified anchor keypoint along its ray to the depth that its matches in
+    the verifying frames give at their known poses (`depth_along_rays`), where one pixel
+    there moves that depth by at most this fraction; the NeRF's depth stays elsewhere (0:
+    off; `cpu`: 0.1). Measured at `cpu` on the seventeenth session's bench maps and CRR poses
+    (NPR median rot / trans over scale, off -> 0.01 -> 0.03 -> 0.1): temple_ring 0.119 deg
+    / 0.190% -> 0.059 / 0.098% -> 0.072 / 0.113% -> 0.072 / 0.113%; fox 0.046 / 0.134% ->
+    0.046 / 0.134% -> 0.042 / 0.129% -> 0.035 / 0.109%; demo 0.208 / 0.62% -> 0.208 / 0.62%
+    -> 0.168 / 0.61% -> 0.175 / 0.60%."""
 
 
 @dataclass
@@ -230,17 +239,49 @@ def anchor_correspondences(query_feats, anchor: Anchor, ratio: float):
     return query_feats[0][pairs[keep, 0]], X[keep], len(pairs)
 
 
-def verify_points(uv_N2, desc_ND, X_N3, views, ratio: float, max_px: float) -> np.ndarray:
-    """(N,) bool: keypoints whose world point reprojects within max_px of the keypoint it
-    matches in at least one of `views` ((uv, desc, K, R_wfc, centre) of frames at known
-    poses); a keypoint without a world point (NaN) is never verified."""
-    ok = np.zeros(len(uv_N2), bool)
+def verifying_matches(uv_N2, desc_ND, X_N3, views, ratio: float, max_px: float) -> list:
+    """For each of `views` ((uv, desc, K, R_wfc, centre) of frames at known poses): (keypoint
+    indices, their matched uv there) of the keypoints whose world point reprojects within
+    max_px of the keypoint it matches there; a keypoint without a world point (NaN) never
+    does."""
+    out = []
     for v_uv, v_desc, K, R, c in views:
         pairs = ratio_pairs(desc_ND, v_desc, ratio)
         pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
         hit = reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px)
-        ok[pairs[hit, 0]] = True
+        out.append((pairs[hit, 0], v_uv[pairs[hit, 1]]))
+    return out
+
+
+def confirmed(n: int, matches) -> np.ndarray:
+    """(n,) bool: the keypoints that `verifying_matches` found in at least one view."""
+    ok = np.zeros(n, bool)
+    for idx, _ in matches:
+        ok[idx] = True
     return ok
+
+
+def depth_along_rays(origin_3, rays_N3, t0_N, matches, views, max_rel: float):
+    """(N,) distances t along rays origin + t * ray (unit rays) that best explain each ray's
+    `matches` in `views` at their known poses (as `verifying_matches` gives them): one
+    Gauss-Newton step of the reprojection error from t0 (the projection equations, each
+    view's weighted by its depth at t0), exact for exact matches. NaN where no view sees the
+    ray or where one pixel there moves t by more than max_rel of it (too little parallax)."""
+    num, den = np.zeros(len(rays_N3)), np.zeros(len(rays_N3))
+    for (idx, uv), (_, _, K, R, c) in zip(matches, views):
+        P = geo.projection_matrix(K, R, c)
+        a = rays_N3[idx] @ P[:, :3].T  # the projection is (b + t a) up to scale
+        b = P[:, :3] @ origin_3 + P[:, 3]
+        alpha, beta = a[:, :2] - uv * a[:, 2:], b[:2] - uv * b[2]
+        w = 1.0 / (b[2] + t0_N[idx] * a[:, 2]) ** 2  # pixels per unit of the equations
+        np.add.at(num, idx, -w * (alpha * beta).sum(1))
+        np.add.at(den, idx, w * (alpha**2).sum(1))
+    t = np.full(len(rays_N3), np.nan)
+    ok = den > 0
+    t[ok] = num[ok] / den[ok]
+    with np.errstate(invalid="ignore"):
+        t[~(t > 0) | (1.0 / np.sqrt(np.where(ok, den, 1.0)) > max_rel * t)] = np.nan
+    return t
 
 
 def nearest_frames(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
@@ -333,8 +374,16 @@ class AnchorBank:
                     (*self.features(int(i)), self.camera(int(i))[0], self.R[i], self.c[i])
                     for i in near
                 ]
-                ver = verify_points(uv, desc, X, views, self.config.ratio,
-                                    self.config.anchor_verify_px)  # fmt: skip
+                hits = verifying_matches(uv, desc, X, views, self.config.ratio,
+                                         self.config.anchor_verify_px)  # fmt: skip
+                ver = confirmed(len(uv), hits)
+                if self.config.anchor_triangulate > 0:
+                    rays = geo.cam_directions(uv, K) @ self.R[j].T
+                    t0 = np.linalg.norm(X - self.c[j], axis=1)
+                    t = depth_along_rays(self.c[j], rays, t0, hits, views,
+                                         self.config.anchor_triangulate)  # fmt: skip
+                    move = ver & np.isfinite(t)
+                    X[move] = self.c[j] + rays[move] * t[move, None]
                 X[~ver] = np.nan
             self._cache[j] = Anchor(uv, desc, X) if ok else None
             self.checks[j] = (rot, tr)

@@ -241,13 +241,42 @@ def test_verify_points_keeps_points_a_known_view_confirms():
     lifted = X.copy()
     lifted[[3, 4]] *= 1.1  # depth 10% off along the anchor's rays: seen by the first view only
     lifted[17] = np.nan
-    ok = refine.verify_points(uv, desc, lifted, views, 0.8, 0.5)
+    ok = refine.confirmed(21, refine.verifying_matches(uv, desc, lifted, views, 0.8, 0.5))
     want = np.ones(21, bool)
     want[[3, 4, 17, 20]] = False  # 20: in no view
     assert ok.tolist() == want.tolist()
     # the 10% depth error moves those points by pixels in the first view
     shift = project(lifted[[3, 4]], *poses[0]) - views[0][0][[3, 4]]
     assert (np.linalg.norm(shift, axis=1) > 2).all()
+
+
+def test_depth_along_rays_recovers_the_true_depth_from_matches_at_known_poses():
+    """Exact matches in two views at known poses give the true distance along each ray from
+    a start 3% off; a ray seen only from the anchor's own centre (no parallax) gets none."""
+    K = geo.intrinsics_matrix(600.0, 600.0, 160.0, 120.0)
+    rng = np.random.default_rng(7)
+    o = np.array([0.1, -0.2, 0.3])
+    R0 = geo.rotation_from_axis_angle(np.array([0.05, -0.1, 0.02]))
+    rays = geo.cam_directions(rng.uniform([60, 40], [260, 200], (12, 2)), K) @ R0.T
+    t_true = rng.uniform(1.5, 2.5, 12)
+    X = o + rays * t_true[:, None]
+    poses = [
+        (R0 @ geo.rotation_from_axis_angle(np.array([0, 0.15, 0])), o + [0.6, 0, 0]),
+        (R0 @ geo.rotation_from_axis_angle(np.array([0.1, 0, 0])), o + [0, 0.6, 0.1]),
+        (R0 @ geo.rotation_from_axis_angle(np.array([0, 0.1, 0.1])), o),  # same centre
+    ]
+    views = [(None, None, K, R, c) for R, c in poses]
+
+    def seen(idx, R, c):
+        x = (X[idx] - c) @ R @ K.T
+        return idx, x[:, :2] / x[:, 2:]
+
+    matches = [seen(np.arange(0, 8), *poses[0]), seen(np.arange(5, 12), *poses[1])]
+    t = refine.depth_along_rays(o, rays, t_true * 1.03, matches, views[:2], 0.01)
+    np.testing.assert_allclose(t, t_true, rtol=1e-9)
+    only_rotated = [(np.array([], int), np.zeros((0, 2))), (np.array([], int), np.zeros((0, 2))),
+                    seen(np.arange(12), *poses[2])]  # fmt: skip
+    assert np.isnan(refine.depth_along_rays(o, rays, t_true, only_rotated, views, 1.0)).all()
 
 
 class LowerHalfOff(demo.AnalyticRenderer):
@@ -273,6 +302,32 @@ def test_anchor_verification_drops_the_keypoints_with_wrong_depth():
     kept = np.isfinite(a.X_N3).all(1)
     assert kept.sum() >= 3 and not kept[lower].any()
     np.testing.assert_allclose(a.X_N3[kept], exact.X_N3[kept], atol=1e-9)
+
+
+class DepthLong(demo.AnalyticRenderer):
+    """The demo room with every depth 1.5% too long (by a few tenths of a pixel in the
+    neighbouring frames: the verification keeps such points)."""
+
+    def render_image(self, *args, **kwargs):
+        rgb, depth, acc = super().render_image(*args, **kwargs)
+        return rgb, depth * 1.015, acc
+
+
+def test_triangulated_anchor_points_leave_the_nerf_depth_error_behind():
+    """Verified keypoints of an anchor whose depth is 1.5% long, moved along their rays to
+    the depth their matches in the verifying frames give, lie several times closer to the
+    true surface; the same keypoints are kept, each still on its ray."""
+    exact = anchor_scene(demo.AnalyticRenderer)[3].get(3)
+    nerf = anchor_scene(DepthLong, anchor_verify_px=0.5)[3].get(3)
+    cfg, K, _, bank, mapping = anchor_scene(DepthLong, anchor_verify_px=0.5, anchor_triangulate=0.1)
+    tri = bank.get(3)
+    kept = np.isfinite(tri.X_N3).all(1)
+    assert kept.sum() >= 10 and kept.tolist() == np.isfinite(nerf.X_N3).all(1).tolist()
+    err_nerf = np.linalg.norm(nerf.X_N3[kept] - exact.X_N3[kept], axis=1)
+    err_tri = np.linalg.norm(tri.X_N3[kept] - exact.X_N3[kept], axis=1)
+    assert np.median(err_tri) < 0.4 * np.median(err_nerf), (err_tri, err_nerf)
+    P = geo.projection_matrix(K, *mapping[3])
+    assert geo.reprojection_errors(P, tri.X_N3[kept], tri.uv_N2[kept])[0].max() < 1e-6
 
 
 def test_lift_closed_form_and_depth_edges():
