@@ -73,11 +73,12 @@ class RefineConfig:
     """> 0: move each verified anchor keypoint along its ray to the depth that its matches in
     the verifying frames give at their known poses (`depth_along_rays`), where one pixel
     there moves that depth by at most this fraction; the NeRF's depth stays elsewhere (0:
-    off; `cpu`: 0.1). Measured at `cpu` on the seventeenth session's bench maps and CRR poses
+    off; `cpu`: 0.03). Measured at `cpu` on the seventeenth session's bench maps and CRR poses
     (NPR median rot / trans over scale, off -> 0.01 -> 0.03 -> 0.1): temple_ring 0.119 deg
     / 0.190% -> 0.059 / 0.098% -> 0.072 / 0.113% -> 0.072 / 0.113%; fox 0.046 / 0.134% ->
     0.046 / 0.134% -> 0.042 / 0.129% -> 0.035 / 0.109%; demo 0.208 / 0.62% -> 0.208 / 0.62%
-    -> 0.168 / 0.61% -> 0.175 / 0.60%."""
+    -> 0.168 / 0.61% -> 0.175 / 0.60%; at 0.1 the demo's and fox's worst queries end further
+    off (docs/EXPERIMENTS.md: Triangulated anchor points)."""
 
 
 @dataclass
