@@ -218,7 +218,7 @@ def test_anchor_self_check_rejects_wrong_depth():
     assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks.values())
 
 
-def test_verify_points_keeps_points_a_known_view_confirms():
+def test_verifying_matches_keep_points_a_known_view_confirms():
     """A keypoint's world point is verified where it reprojects onto the keypoint it matches
     in a view at a known pose; a point 10% too deep, one without a point (NaN) and one no view
     matches are not."""
