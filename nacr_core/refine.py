@@ -274,14 +274,13 @@ def depth_along_rays(origin_3, rays_N3, t0_N, matches, views, max_rel: float):
         a = rays_N3[idx] @ P[:, :3].T  # the projection is (b + t a) up to scale
         b = P[:, :3] @ origin_3 + P[:, 3]
         alpha, beta = a[:, :2] - uv * a[:, 2:], b[:2] - uv * b[2]
-        w = 1.0 / (b[2] + t0_N[idx] * a[:, 2]) ** 2  # pixels per unit of the equations
+        w = 1.0 / (b[2] + t0_N[idx] * a[:, 2]) ** 2  # residuals (pixels x depth) to pixels
         np.add.at(num, idx, -w * (alpha * beta).sum(1))
         np.add.at(den, idx, w * (alpha**2).sum(1))
-    t = np.full(len(rays_N3), np.nan)
     ok = den > 0
-    t[ok] = num[ok] / den[ok]
-    with np.errstate(invalid="ignore"):
-        t[~(t > 0) | (1.0 / np.sqrt(np.where(ok, den, 1.0)) > max_rel * t)] = np.nan
+    t, per_px = np.full(len(rays_N3), np.nan), np.full(len(rays_N3), np.inf)
+    t[ok], per_px[ok] = num[ok] / den[ok], 1.0 / np.sqrt(den[ok])  # per_px: t moved by 1 px
+    t[~((t > 0) & (per_px <= max_rel * t))] = np.nan
     return t
 
 
