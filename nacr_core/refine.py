@@ -419,8 +419,6 @@ def refine(
     t0 = time.time()
     h, w = query_rgb.shape[:2]
     R, c, inliers = R_wfc_33, centre_3, 0
-    rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
-    score = photometric_score(query_rgb, rgb)
     refined, n_matches, note = False, 0, None
     cands, fixed = [], (np.zeros((0, 2)), np.zeros((0, 3)))
     if query_feats is None:
@@ -436,11 +434,13 @@ def refine(
     if cands:
         inl, Ra, ca, q_uv, X = max(cands, key=lambda t: t[0])
         if inl > support(q_uv, X, K_33, R, c, config.max_error_px):
-            rgb, depth, acc = nerf.render_image(K_33, Ra, ca, w, h, appearance)
             R, c, inliers, refined = Ra, ca, inl, True
-            score = photometric_score(query_rgb, rgb)
         else:
             fixed = (np.zeros((0, 2)), np.zeros((0, 3)))
+    # rendered only at the pose the rounds start from (the estimate's render is not needed
+    # where an anchor's pose replaces it)
+    rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
+    score = photometric_score(query_rgb, rgb)
     for _ in range(config.iterations):
         render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
         q_uv, X, n, why = correspondences(query_feats, render, depth, acc, K_33, R, c, config)

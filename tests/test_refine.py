@@ -115,21 +115,39 @@ def anchor_scene(renderer_cls, **config):
     return cfg, K, renderer, bank, mapping
 
 
+class Recording(demo.AnalyticRenderer):
+    """The exact room, recording the camera centre of every whole-image render."""
+
+    def __init__(self, seed):
+        super().__init__(seed)
+        self.centres = []
+
+    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None, mask=None):
+        if mask is None:
+            self.centres.append(np.array(centre_3, float))
+        return super().render_image(K_33, R_wfc_33, centre_3, width, height, appearance, mask)
+
+
 @pytest.mark.parametrize("joint", [False, True])
 def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
-    cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
+    cfg, K, renderer, bank, mapping = anchor_scene(Recording)
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
     query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
     R0 = R @ geo.rotation_from_axis_angle(np.deg2rad(30) * np.array([0.0, 1.0, 0.0]))
     c0 = c + np.array([1.0, -0.6, 0.3]) * 0.3 / np.linalg.norm([1.0, -0.6, 0.3])  # 30 cm off
     alone = refine.refine(renderer, query, K, R0, c0, refine.RefineConfig(anchors=0))
     assert geo.rotation_error_deg(alone.R_world_from_cam_33, R) > 1.0  # the render alone fails
-    out = refine.refine(
-        renderer, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0)
-    )
+    renderer.centres.clear()
+    cfg = refine.RefineConfig(joint_anchors=joint)
+    out = refine.refine(renderer, query, K, R0, c0, cfg, anchors=bank.near(R0, c0))
     assert out.refined, out.note
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
     assert geo.translation_error(out.centre_3, c) < 0.002
+    # the anchors' pose replaced the estimate, whose own render would have been wasted: the
+    # first whole image rendered is at the anchors' pose, not 30 cm off at the estimate
+    assert renderer.centres
+    assert min(np.linalg.norm(x - c0) for x in renderer.centres) > 0.25
+    assert np.linalg.norm(renderer.centres[0] - c) < 0.01
     # exact depth: every anchor passes its self-check (errors are SIFT's at 192 px)
     assert len(bank.trusted()) == len(bank.checks) > 0
 
