@@ -410,33 +410,35 @@ def refine(
     With `anchors` (mapping frames near the estimate), the first round also solves PnP
     against each anchor's real image lifted by its rendered depth: real-to-real matches
     survive estimates too far off for the render at the estimate to match, and the rounds
-    that follow refine that pose against renders. The anchor pose with the most inliers
-    replaces the estimate when it explains more of its matches than the estimate does
-    (`support`): a geometric test, since a weak NeRF's render can correlate better with the
-    query at a wrong pose than at the true one (temple_ring at `cpu`: NCC 0.20 at a CRR pose
-    3 deg off, -0.004 at the true pose). `query_feats`: the query's `features` at
-    `config.sift_contrast`, where the caller has them already."""
+    that follow refine that pose against renders. The matches of every anchor whose own PnP
+    solves are solved together, and that pose replaces the estimate when it explains more of
+    them than the estimate does (`support`): a geometric test, since a weak NeRF's render can
+    correlate better with the query at a wrong pose than at the true one (temple_ring at
+    `cpu`: NCC 0.20 at a CRR pose 3 deg off, -0.004 at the true pose). `query_feats`: the
+    query's `features` at `config.sift_contrast`, where the caller has them already."""
     t0 = time.time()
     h, w = query_rgb.shape[:2]
     R, c, inliers = R_wfc_33, centre_3, 0
     refined, n_matches, note = False, 0, None
-    cands, fixed = [], (np.zeros((0, 2)), np.zeros((0, 3)))
+    fixed = np.zeros((0, 2)), np.zeros((0, 3))
     if query_feats is None:
         query_feats = features(query_rgb, config.sift_contrast)
+    solved = []  # the matches of each anchor whose own PnP solves
     for a in anchors:
         q_uv, X, n = anchor_correspondences(query_feats, a, config.ratio)
         n_matches = max(n_matches, n)
         Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config)
         if Ra is not None:
-            cands.append((inl, Ra, ca, q_uv, X))
-            if config.joint_anchors:  # world points of an anchor that solved: kept for later
-                fixed = (np.concatenate([fixed[0], q_uv]), np.concatenate([fixed[1], X]))
-    if cands:
-        inl, Ra, ca, q_uv, X = max(cands, key=lambda t: t[0])
-        if inl > support(q_uv, X, K_33, R, c, config.max_error_px):
+            solved.append((q_uv, X, Ra, ca, inl))
+    if solved:
+        # one PnP on all of them: each anchor sees a few walls, and one anchor's pose is as
+        # ill-conditioned as its matches are clustered (docs/EXPERIMENTS.md: Joint anchors)
+        q_uv, X = (np.concatenate(m) for m in list(zip(*solved))[:2])
+        Ra, ca, inl = solved[0][2:] if len(solved) == 1 else solve(q_uv, X, K_33, w, h, config)[:3]
+        if Ra is not None and inl > support(q_uv, X, K_33, R, c, config.max_error_px):
             R, c, inliers, refined = Ra, ca, inl, True
-        else:
-            fixed = (np.zeros((0, 2)), np.zeros((0, 3)))
+            if config.joint_anchors:  # the anchors' matches, kept for the render rounds
+                fixed = q_uv, X
     # rendered only at the pose the rounds start from (the estimate's render is not needed
     # where an anchor's pose replaces it)
     rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)

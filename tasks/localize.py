@@ -168,7 +168,8 @@ class RefinePoses(_Queries, _RegressorStage):
     # the retrieved mapping frame
     # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
     # 10: PnP's RANSAC seeded (reproducible)
-    CODE_VERSION = 11  # 11: anchor keypoints verified by neighbouring mapping frames
+    # 11: anchor keypoints verified by neighbouring mapping frames
+    CODE_VERSION = 12  # 12: the anchors' matches solved in one PnP
     STAGE = "stage2"
     resources = {}
 

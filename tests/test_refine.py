@@ -214,6 +214,41 @@ def test_anchor_pose_is_taken_on_geometry_when_renders_do_not_resemble_the_query
     assert geo.translation_error(out.centre_3, c) < 0.01
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_anchors_matches_are_solved_together(seed):
+    """Four anchors, each matching 20 query keypoints (0.5 px noise) clustered on one small
+    patch of the scene: every anchor's own PnP is ill-conditioned, one PnP on all of their
+    matches is not. The refined pose is closer to the truth than any single anchor's."""
+    rng = np.random.default_rng(seed)
+    K = geo.intrinsics_matrix(200.0, 200.0, 96.0, 72.0)
+    anchors, uv_q, desc_q = [], [], []
+    for u, v in ((40, 30), (150, 35), (45, 115), (155, 110)):  # the four clusters' pixels
+        z = rng.uniform(2.0, 3.0)
+        X = np.array([(u - 96) / 200 * z, (v - 72) / 200 * z, z]) + rng.uniform(
+            -0.08, 0.08, (20, 3)
+        )
+        desc = rng.normal(size=(20, 128)).astype(np.float32)
+        uv = X[:, :2] / X[:, 2:] * 200 + [96, 72]  # the true camera: identity at the origin
+        anchors.append(refine.Anchor(uv, desc, X))
+        uv_q.append(uv + rng.normal(0, 0.5, uv.shape))
+        desc_q.append(desc)
+    feats = np.concatenate(uv_q), np.concatenate(desc_q)
+    cfg = refine.RefineConfig(iterations=0, max_error_px=1.0)
+    single = []
+    for a in anchors:
+        q_uv, X, _ = refine.anchor_correspondences(feats, a, cfg.ratio)
+        R, _, _, _ = refine.solve(q_uv, X, K, 192, 144, cfg)
+        single.append(np.inf if R is None else geo.rotation_error_deg(R, np.eye(3)))
+    R0 = geo.rotation_from_axis_angle(np.deg2rad(3) * np.array([0.6, 0.8, 0.0]))
+    query = np.zeros((144, 192, 3), np.uint8)  # only the anchors' matches count here
+    out = refine.refine(FlatColour(0), query, K, R0, np.array([0.03, -0.04, 0.0]), cfg,
+                        anchors=anchors, query_feats=feats)  # fmt: skip
+    assert out.refined and out.inliers > max(len(a.X_N3) for a in anchors)
+    err = geo.rotation_error_deg(out.R_world_from_cam_33, np.eye(3))
+    assert err < 0.6 and err < min(single)
+    assert np.linalg.norm(out.centre_3) < 0.03
+
+
 def test_support_counts_the_matches_a_pose_reprojects():
     K = geo.intrinsics_matrix(100.0, 100.0, 50.0, 40.0)
     R = geo.rotation_from_axis_angle(np.array([0.05, -0.1, 0.02]))
