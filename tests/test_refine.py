@@ -138,8 +138,8 @@ def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
     alone = refine.refine(renderer, query, K, R0, c0, refine.RefineConfig(anchors=0))
     assert geo.rotation_error_deg(alone.R_world_from_cam_33, R) > 1.0  # the render alone fails
     renderer.centres.clear()
-    cfg = refine.RefineConfig(joint_anchors=joint)
-    out = refine.refine(renderer, query, K, R0, c0, cfg, anchors=bank.near(R0, c0))
+    config = refine.RefineConfig(joint_anchors=joint)
+    out = refine.refine(renderer, query, K, R0, c0, config, anchors=bank.near(R0, c0))
     assert out.refined, out.note
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
     assert geo.translation_error(out.centre_3, c) < 0.002
@@ -215,7 +215,7 @@ def test_anchor_pose_is_taken_on_geometry_when_renders_do_not_resemble_the_query
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_anchors_matches_are_solved_together(seed):
+def test_the_anchors_matches_are_solved_in_one_pnp(seed):
     """Four anchors, each matching 20 query keypoints (0.5 px noise) clustered on one small
     patch of the scene: every anchor's own PnP is ill-conditioned, one PnP on all of their
     matches is not. The refined pose is closer to the truth than any single anchor's."""
@@ -224,9 +224,8 @@ def test_anchors_matches_are_solved_together(seed):
     anchors, uv_q, desc_q = [], [], []
     for u, v in ((40, 30), (150, 35), (45, 115), (155, 110)):  # the four clusters' pixels
         z = rng.uniform(2.0, 3.0)
-        X = np.array([(u - 96) / 200 * z, (v - 72) / 200 * z, z]) + rng.uniform(
-            -0.08, 0.08, (20, 3)
-        )
+        centre = np.array([(u - 96) / 200 * z, (v - 72) / 200 * z, z])
+        X = centre + rng.uniform(-0.08, 0.08, (20, 3))  # 16 cm across: 11-16 px in the query
         desc = rng.normal(size=(20, 128)).astype(np.float32)
         uv = X[:, :2] / X[:, 2:] * 200 + [96, 72]  # the true camera: identity at the origin
         anchors.append(refine.Anchor(uv, desc, X))
