@@ -423,18 +423,17 @@ def refine(
     fixed = np.zeros((0, 2)), np.zeros((0, 3))
     if query_feats is None:
         query_feats = features(query_rgb, config.sift_contrast)
-    solved = []  # the matches of each anchor whose own PnP solves
+    solved = []  # (query uv, world points) of each anchor whose own PnP solves
     for a in anchors:
         q_uv, X, n = anchor_correspondences(query_feats, a, config.ratio)
         n_matches = max(n_matches, n)
-        Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config)
-        if Ra is not None:
-            solved.append((q_uv, X, Ra, ca, inl))
+        if solve(q_uv, X, K_33, w, h, config)[0] is not None:
+            solved.append((q_uv, X))
     if solved:
         # one PnP on all of them: each anchor sees a few walls, and one anchor's pose is as
         # ill-conditioned as its matches are clustered (docs/EXPERIMENTS.md: Joint anchors)
-        q_uv, X = (np.concatenate(m) for m in list(zip(*solved))[:2])
-        Ra, ca, inl = solved[0][2:] if len(solved) == 1 else solve(q_uv, X, K_33, w, h, config)[:3]
+        q_uv, X = (np.concatenate(m) for m in zip(*solved))
+        Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config)
         if Ra is not None and inl > support(q_uv, X, K_33, R, c, config.max_error_px):
             R, c, inliers, refined = Ra, ca, inl, True
             if config.joint_anchors:  # the anchors' matches, kept for the render rounds
