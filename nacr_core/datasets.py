@@ -21,7 +21,15 @@ from . import geometry as geo
 
 log = logging.getLogger("nacr")
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".PNG", ".JPEG")
+# Every format OpenCV reads, matched case-insensitively; other files in an image folder are
+# listed (Scene.ignored, a warning), never dropped silently.
+IMAGE_SUFFIXES = frozenset(
+    ".bmp .dib .jpeg .jpg .jpe .jp2 .png .webp .avif .pbm .pgm .ppm .pxm .pnm .sr .ras "
+    ".tiff .tif .exr .hdr .pic".split()
+)
+MIN_MAPPING_FRAMES = 4
+"""The fewest mapping frames NaCR maps: the regressor is conditioned on 3 reference views
+(distinct mapping frames) and the NeRF and the orientation audit need overlapping views."""
 LAYOUTS = (
     "ACE layout ({train,test}/{rgb,poses,calibration})",
     "COLMAP (sparse/0 or sparse/)",
@@ -61,6 +69,8 @@ class Scene:
     frames: list[Frame] = field(default_factory=list)
     metric: bool = False
     """Whether scene units are metres (enables the cm recall thresholds)."""
+    ignored: list[str] = field(default_factory=list)
+    """Files in the scene's image folders that are not images (relative paths)."""
 
     def split(self, name: str) -> list[Frame]:
         return [f for f in self.frames if f.split == name]
@@ -159,8 +169,93 @@ def _check_scene(scene: Scene) -> None:
             )
         if not geo.is_rotation(f.R_world_from_cam_33, tol=1e-3):
             raise SceneError(f"{src}: rotation is not orthonormal with det 1")
+        check_intrinsics(src, f.K_33, f.width, f.height)
     if not scene.split("train"):
         raise SceneError(f"{scene.root}: scene has no mapping (train) frames")
+
+
+def check_mappable(scene: Scene, long_side: int) -> None:
+    """What ingest requires of a scene beyond readable frames: at least MIN_MAPPING_FRAMES
+    mapping frames, cameras that do not all sit at one point, and every frame of one working
+    size at `long_side` (the regressor trains on batches of equal images)."""
+    train = scene.split("train")
+    if len(train) < MIN_MAPPING_FRAMES:
+        raise SceneError(
+            f"{scene.root}: {len(train)} mapping (train) frames; NaCR maps scenes of at least "
+            f"{MIN_MAPPING_FRAMES} (3 reference views and overlapping views for the NeRF)"
+        )
+    centres = np.stack([f.centre_3 for f in train])
+    if geo.scene_scale(centres) <= 1e-9 * max(1.0, float(np.abs(centres).max())):
+        raise SceneError(
+            f"{scene.root}: every mapping camera sits at one point ({centres[0]}); the poses "
+            "give no baseline, so the scene has no scale"
+        )
+    sizes = [working_size(f.width, f.height, long_side) for f in scene.frames]
+    values, counts = np.unique(np.array(sizes), axis=0, return_counts=True)
+    if len(values) > 1:
+        common = tuple(int(v) for v in values[counts.argmax()])
+        odd = [f"{f.image_path.name} ({f.width}x{f.height})" for f, s in zip(scene.frames, sizes)
+               if s != common]  # fmt: skip
+        raise SceneError(
+            f"{scene.root}: images of more than one aspect ratio; most come to "
+            f"{common[0]}x{common[1]} at the working resolution, these do not: {listing(odd)}"
+        )
+
+
+def listing(names, n: int = 20) -> str:
+    """The first n names, comma-separated, with ' ...' where more follow."""
+    names = [str(x) for x in names]
+    return ", ".join(names[:n]) + (" ..." if len(names) > n else "")
+
+
+def is_image(path: Path) -> bool:
+    return path.suffix.lower() in IMAGE_SUFFIXES
+
+
+def list_images(folder: Path, ignored: list[str], root: Path, keep=()) -> list[Path]:
+    """The image files in `folder`, sorted; every other file (except the names in `keep`) is
+    appended to `ignored` as a path relative to `root` and logged."""
+    if not folder.is_dir():
+        raise SceneError(f"{folder}: image folder does not exist")
+    files = sorted(p for p in folder.iterdir() if p.is_file())
+    other = [p for p in files if not is_image(p) and p.name not in keep]
+    if other:
+        log.warning(
+            "%s: %d files are not images (suffixes OpenCV reads: %s) and are ignored: %s",
+            folder, len(other), " ".join(sorted(IMAGE_SUFFIXES)),
+            listing(p.name for p in other),
+        )  # fmt: skip
+        ignored += [str(p.relative_to(root)) for p in other]
+    return [p for p in files if is_image(p)]
+
+
+def exif_orientation(path: Path) -> int:
+    """The EXIF orientation flag of an image file (1, the stored pixels as they are, where it
+    has none)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(0x0112, 1))
+    except Exception:  # not a format PIL reads, or no EXIF block: nothing to apply
+        return 1
+
+
+def check_intrinsics(path, K_33: np.ndarray, width: int, height: int) -> None:
+    """The principal point inside the image and a focal length whose field of view lies
+    between 1 and 170 degrees (anything else is a unit or convention mix-up)."""
+    fx, fy, cx, cy = K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]
+    if not (0 < cx < width and 0 < cy < height):
+        raise SceneError(
+            f"{path}: principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image"
+        )
+    for f, side, name in ((fx, width, "fx"), (fy, height, "fy")):
+        fov = np.rad2deg(2 * np.arctan(side / (2 * f))) if f > 0 else 180.0
+        if not 1.0 <= fov <= 170.0:
+            raise SceneError(
+                f"{path}: {name}={f:g} px gives a {fov:.2f} deg field of view over {side} px; "
+                "expected 1-170 deg (is the focal length in pixels of this image?)"
+            )
 
 
 def _every_nth_split(n: int, query_every: int) -> list[str]:
@@ -172,10 +267,38 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise SceneError(f"{path}: image is missing")
     if path.stat().st_size == 0:
         raise SceneError(f"{path}: image file is empty (0 bytes)")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise SceneError(f"{path}: image cannot be decoded")
     return img.shape[1], img.shape[0]
+
+
+def read_source_rgb(path: Path) -> np.ndarray:
+    """A source image as RGB uint8, by one rule: the stored pixels, EXIF orientation ignored
+    (poses from SfM belong to the stored pixels; `exif_orientation` finds the flags ingest
+    warns about); grayscale to three equal channels; 16-bit to 8-bit (v / 257, so 65535 is
+    255); floating point (EXR, HDR) clipped to [0, 1]; an alpha channel composited over
+    white."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None:
+        raise SceneError(f"{path}: image cannot be decoded")
+    if img.dtype == np.uint16:
+        img = np.round(img / 257.0)
+    elif img.dtype.kind == "f":
+        img = np.clip(img, 0, 1) * 255.0
+    elif img.dtype != np.uint8:
+        raise SceneError(f"{path}: {img.dtype} pixels; expected 8- or 16-bit or floating point")
+    img = img.astype(np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    elif img.shape[2] == 4:
+        a = img[..., 3:] / 255.0
+        img = img[..., :3] * a + 255.0 * (1 - a)
+    elif img.shape[2] != 3:
+        raise SceneError(f"{path}: {img.shape[2]} channels; expected 1, 3 or 4")
+    return cv2.cvtColor(np.round(img).astype(np.uint8), cv2.COLOR_BGR2RGB)
 
 
 def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -192,24 +315,40 @@ def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- ACE
+def _frame_key(path: Path) -> str:
+    """ACE names one frame's files alike up to the first dot (`frame-000000.color.png`,
+    `frame-000000.pose.txt`, `frame-000000.calibration.txt`)."""
+    return path.name.split(".", 1)[0]
+
+
 def read_ace(d: Path) -> Scene:
     scene = Scene(d.name, d, "ace", metric=True)
     for split in ("train", "test"):
         sd = d / split
         if not sd.is_dir():
             continue
-        images = sorted(p for p in (sd / "rgb").iterdir() if p.suffix in IMAGE_EXTS)
-        poses = sorted((sd / "poses").glob("*.txt"))
-        calibs = sorted((sd / "calibration").glob("*.txt"))
-        if not (len(images) == len(poses) == len(calibs)):
+        images = {_frame_key(p): p for p in list_images(sd / "rgb", scene.ignored, d)}
+        poses = {_frame_key(p): p for p in sorted((sd / "poses").glob("*.txt"))}
+        calibs = {_frame_key(p): p for p in sorted((sd / "calibration").glob("*.txt"))}
+        unpaired = sorted(
+            f"{kind}/{files[k].name}"
+            for kind, files in (("rgb", images), ("poses", poses), ("calibration", calibs))
+            for k in files
+            if not (k in images and k in poses and k in calibs)
+        )
+        if unpaired:
             raise SceneError(
-                f"{sd}: {len(images)} images, {len(poses)} pose files and "
-                f"{len(calibs)} calibration files; they must pair one to one"
+                f"{sd}: files pair by name up to the first dot, one image, pose and "
+                f"calibration each; these have no partner: {listing(unpaired)}"
             )
-        for img, pose, cal in zip(images, poses, calibs):
+        for key in sorted(images):
+            img, pose, cal = images[key], poses[key], calibs[key]
             T = _read_matrix(pose, (4, 4))
             w, h = _image_size(img)
-            c = np.loadtxt(cal, ndmin=2)
+            try:
+                c = np.loadtxt(cal, ndmin=2)
+            except ValueError as e:
+                raise SceneError(f"{cal}: cannot parse numbers ({e})") from e
             if c.size == 1:
                 K = geo.intrinsics_matrix(float(c.ravel()[0]), float(c.ravel()[0]), w / 2, h / 2)
             elif c.shape == (3, 3):
@@ -295,15 +434,19 @@ def read_transforms(d: Path, query_every: int) -> Scene:
     except (json.JSONDecodeError, KeyError) as e:
         raise SceneError(f"{path}: malformed transforms.json ({e})") from e
     scene = Scene(d.name, d, "transforms")
+    if not isinstance(frames, list):
+        raise SceneError(f"{path}: 'frames' must be a list of frames")
+    for i, fr in enumerate(frames):
+        missing = [k for k in ("file_path", "transform_matrix") if k not in fr]
+        if missing:
+            raise SceneError(f"{path}: frame {i} has no {' or '.join(missing)}")
     frames = sorted(frames, key=lambda f: f["file_path"])
     splits = _every_nth_split(len(frames), query_every)
     for i, (fr, split) in enumerate(zip(frames, splits)):
         get = lambda k, fr=fr: fr.get(k, meta.get(k))  # noqa: E731 - per-frame over shared
         img = d / fr["file_path"]
-        if not img.suffix:
-            img = next(
-                (img.with_suffix(e) for e in IMAGE_EXTS if img.with_suffix(e).is_file()), img
-            )
+        if not img.suffix and img.parent.is_dir():
+            img = next((p for p in sorted(img.parent.glob(img.name + ".*")) if is_image(p)), img)
         try:
             w, h = int(get("w")), int(get("h"))
             fx = float(get("fl_x"))
@@ -314,7 +457,10 @@ def read_transforms(d: Path, query_every: int) -> Scene:
                 f"{path}: frame {i} ({fr['file_path']}) lacks intrinsics (w, h, fl_x, cx, cy): {e}"
             ) from e
         dist = np.array([float(get(k) or 0.0) for k in ("k1", "k2", "p1", "p2")])
-        T = np.asarray(fr["transform_matrix"], dtype=np.float64)
+        try:
+            T = np.asarray(fr["transform_matrix"], dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise SceneError(f"{path}: frame {i} transform_matrix is not numeric ({e})") from e
         if T.shape != (4, 4):
             raise SceneError(
                 f"{path}: frame {i} transform_matrix has shape {T.shape}, expected 4 x 4"
@@ -342,10 +488,10 @@ def read_llff(d: Path, query_every: int) -> Scene:
     arr = np.load(path)
     if arr.ndim != 2 or arr.shape[1] != 17:
         raise SceneError(f"{path}: shape {arr.shape}, expected (N, 17)")
-    images = sorted(p for p in (d / "images").iterdir() if p.suffix in IMAGE_EXTS)
+    scene = Scene(d.name, d, "llff")
+    images = list_images(d / "images", scene.ignored, d)
     if len(images) != len(arr):
         raise SceneError(f"{path}: {len(arr)} poses but {len(images)} images in {d / 'images'}")
-    scene = Scene(d.name, d, "llff")
     for img, row, split in zip(images, arr, _every_nth_split(len(arr), query_every)):
         M = row[:15].reshape(3, 5)
         _, w, f = M[:, 4]  # (height, width, focal) at full resolution
@@ -374,7 +520,10 @@ def read_middlebury(d: Path, query_every: int) -> Scene:
     for i, (r, split) in enumerate(zip(rows, _every_nth_split(n, query_every))):
         if len(r) != 22:
             raise SceneError(f"{path}: line {i + 2} has {len(r)} fields, expected 22")
-        vals = np.array(r[1:], dtype=np.float64)
+        try:
+            vals = np.array(r[1:], dtype=np.float64)
+        except ValueError as e:
+            raise SceneError(f"{path}: line {i + 2} ({r[0]}): a field is not a number ({e})") from e
         K, R_cw, t_cw = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:]
         R, c = geo.invert_rt(R_cw, t_cw)
         img = d / r[0]
@@ -390,20 +539,19 @@ def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
 
 
 def load_image(frame: Frame) -> np.ndarray:
-    """RGB uint8 image of a frame, undistorted (same K) when it has distortion."""
-    bgr = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise SceneError(f"{frame.image_path}: image cannot be decoded")
-    if bgr.shape[1] != frame.width or bgr.shape[0] != frame.height:
+    """RGB uint8 image of a frame (`read_source_rgb`), undistorted (same K) when it has
+    distortion."""
+    rgb = read_source_rgb(frame.image_path)
+    if rgb.shape[1] != frame.width or rgb.shape[0] != frame.height:
         raise SceneError(
-            f"{frame.image_path}: image is {bgr.shape[1]}x{bgr.shape[0]}, but the "
+            f"{frame.image_path}: image is {rgb.shape[1]}x{rgb.shape[0]}, but the "
             f"calibration says {frame.width}x{frame.height}"
         )
     if frame.rotated_180:
-        bgr = np.ascontiguousarray(bgr[::-1, ::-1])
+        rgb = np.ascontiguousarray(rgb[::-1, ::-1])
     if frame.distortion is not None:
-        bgr = cv2.undistort(bgr, frame.K_33, np.asarray(frame.distortion, dtype=np.float64))
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        rgb = cv2.undistort(rgb, frame.K_33, np.asarray(frame.distortion, dtype=np.float64))
+    return rgb
 
 
 def working_image(f: Frame, long_side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -436,11 +584,32 @@ def fix_orientation(scene: Scene, config: audit.AuditConfig) -> dict:
             "%s: %d images agree with their poses only turned by 180 degrees; ingest turns "
             "them back: %s", scene.name, len(turned), ", ".join(turned),
         )  # fmt: skip
+    unverified = [f.frame_id for f, v in zip(scene.frames, res.verified_N) if not v]
+    if unverified:
+        log.warning(
+            "%s: the orientation audit could verify %d images against no neighbour (too few "
+            "matches); their orientation is taken as stored: %s", scene.name, len(unverified),
+            listing(unverified),
+        )  # fmt: skip
     return {
         "rotated_180": turned,
         "orientation_unverified": int((~res.verified_N).sum()),
         "orientation_pairs": res.pairs,
     }
+
+
+def exif_rotated(frames: list[Frame]) -> list[str]:
+    """Frames whose files carry an EXIF orientation other than 1, which ingest ignores
+    (`read_source_rgb`); logged, since a photo app would show them turned."""
+    flagged = [f for f in frames if exif_orientation(f.image_path) != 1]
+    if flagged:
+        log.warning(
+            "%d images carry an EXIF orientation flag, which NaCR ignores: poses belong to "
+            "the stored pixels (rotate the files themselves if the poses were made from the "
+            "turned images): %s", len(flagged),
+            listing(f.image_path for f in flagged),
+        )  # fmt: skip
+    return [f.frame_id for f in flagged]
 
 
 def ingest(scene: Scene, out_dir: Path, config: IngestConfig) -> dict:
@@ -549,9 +718,9 @@ def read_query_folder(d: Path) -> list[Frame]:
         if parts[0] in cams:
             raise SceneError(f"{spec} line {n}: {parts[0]} is given twice")
         cams[parts[0]] = vals
-    images = sorted(p for p in d.iterdir() if p.suffix in IMAGE_EXTS)
+    images = list_images(d, [], d, keep=(QUERY_INTRINSICS,))
     if not images:
-        raise SceneError(f"{d}: no query images ({', '.join(IMAGE_EXTS[:3])})")
+        raise SceneError(f"{d}: no query images (suffixes: {' '.join(sorted(IMAGE_SUFFIXES))})")
     unknown = sorted(set(cams) - {p.name for p in images} - {"*"})
     if unknown:
         raise SceneError(f"{spec}: intrinsics for images that are not in {d}: {unknown}")
@@ -562,6 +731,7 @@ def read_query_folder(d: Path) -> list[Frame]:
             raise SceneError(f"{p}: no intrinsics for this image in {spec} (and no '*' line)")
         w, h = _image_size(p)
         K = geo.intrinsics_matrix(*vals[:4])
+        check_intrinsics(f"{p} (intrinsics from {spec})", K, w, h)
         dist = vals[4:] if len(vals) == 8 and np.any(vals[4:]) else None
         nan = np.full(3, np.nan)
         frames.append(Frame(p.stem, "query", p, K, np.full((3, 3), np.nan), nan, w, h, dist))

@@ -24,16 +24,27 @@ class IngestScene(ArtifactTask):
 
     def scene_dir(self) -> Path:
         root = Path(settings()["data_root"])
-        if self.scene.lower() == "demo" and not (root / "demo").is_dir():
+        # the built-in demo, (re)generated where absent or made with another preset's config;
+        # a scene of the user's own named demo (no demo.json) is left alone
+        if self.scene.lower() == "demo" and (
+            not (root / "demo").is_dir() or demo.config_of(root / "demo") is not None
+        ):
             demo.generate(root / "demo", presets.resolve(self.preset_name, "demo", demo.DemoConfig))
         return datasets.resolve_scene_dir(root, self.scene)
 
     def fingerprint(self) -> dict:
-        return {"sources": datasets.fingerprint(self.scene_dir())}
+        d = self.scene_dir()
+        # files whose EXIF orientation ingest ignores key the version too: builds that
+        # applied the flag made other pixels from the same files
+        exif = [str(p.relative_to(d)) for p in datasets.source_files(d)
+                if datasets.is_image(p) and datasets.exif_orientation(p) != 1]  # fmt: skip
+        return {"sources": datasets.fingerprint(d), **({"exif_ignored": exif} if exif else {})}
 
     def build(self, out_dir: Path) -> dict:
         cfg = self.config()
         scene = datasets.load_scene(self.scene_dir(), query_every=cfg.query_every)
+        datasets.check_mappable(scene, cfg.long_side)
+        exif = datasets.exif_rotated(scene.frames)
         audit = cfg.orientation_audit and datasets.fix_orientation(scene, cfg.orientation_audit)
         cols = datasets.ingest(scene, out_dir, cfg)
         dc.write_table(cols, dc.FRAMES, out_dir / "frames.parquet")
@@ -42,6 +53,8 @@ class IngestScene(ArtifactTask):
             "metric": scene.metric,
             "train_frames": len(scene.split("train")),
             "test_frames": len(scene.split("test")),
+            "exif_orientation_ignored": exif,
+            "ignored_files": scene.ignored,
             **(audit or {}),
         }
 
@@ -71,6 +84,11 @@ class IngestQueries(ArtifactTask):
 
     def build(self, out_dir: Path) -> dict:
         qs = datasets.read_query_folder(Path(self.queries))
+        exif = datasets.exif_rotated(qs)
         cols = datasets.ingest_queries(qs, out_dir, self.config())
         dc.write_table(cols, dc.QUERIES, out_dir / "queries.parquet")
-        return {"folder": str(Path(self.queries).resolve()), "queries": len(qs)}
+        return {
+            "folder": str(Path(self.queries).resolve()),
+            "queries": len(qs),
+            "exif_orientation_ignored": exif,
+        }

@@ -222,6 +222,26 @@ def _break(case: str, d: Path):
         np.savetxt(c, geo.intrinsics_matrix(-5, 50, 20, 15))
     elif case == "malformed pose":
         p.write_text("1 0 0\n0 1 0\n0 0 1\n")
+    elif case == "unparsable calibration":
+        sorted((d / "train/calibration").glob("*.txt"))[0].write_text("fx = 50\n")
+    elif case == "principal point outside":
+        c = sorted((d / "train/calibration").glob("*.txt"))[0]
+        np.savetxt(c, geo.intrinsics_matrix(50, 50, 100, 15))
+    elif case == "implausible focal":
+        c = sorted((d / "train/calibration").glob("*.txt"))[0]
+        np.savetxt(c, geo.intrinsics_matrix(0.5, 0.5, 20, 15))  # 2 atan(40) = 177.14 deg
+    elif case == "too few frames":
+        p.unlink()
+        for kind in ("rgb", "calibration"):
+            sorted((d / "train" / kind).glob("f002.*"))[0].unlink()
+    elif case == "one point":
+        for q in (d / "train" / "poses").glob("*.txt"):
+            T = np.loadtxt(q)
+            T[:3, 3] = [0.5, -0.25, 1.0]
+            np.savetxt(q, T)
+    elif case == "mixed sizes":
+        img = np.zeros((W, W, 3), np.uint8)  # square among 4:3 frames
+        cv2.imwrite(str(sorted((d / "train/rgb").glob("*.png"))[1]), img)
 
 
 @pytest.mark.parametrize(
@@ -230,11 +250,17 @@ def _break(case: str, d: Path):
         ("missing folder", "no such scene"),
         ("empty image", "empty"),
         ("unreadable image", "cannot be decoded"),
-        ("count mismatch", "pair one to one"),
+        ("count mismatch", "no partner: calibration/f002.calibration.txt, rgb/f002.color.png"),
         ("non-orthonormal", "not orthonormal"),
         ("nan", "NaN"),
         ("bad focal", "focal length must be positive"),
         ("malformed pose", "has 3 rows x 3 columns, expected 4 x 4"),
+        ("unparsable calibration", r"f001.calibration.txt: cannot parse numbers"),
+        ("principal point outside", r"principal point \(100, 15\) lies outside the 40x30"),
+        ("implausible focal", r"f001.color.png: fx=0.5 px gives a 177.14 deg field of view"),
+        ("too few frames", "3 mapping .* frames; NaCR maps scenes of at least 4"),
+        ("one point", "every mapping camera sits at one point"),
+        ("mixed sizes", r"more than one aspect ratio.*these do not: f002.color.png \(40x40\)"),
     ],
 )
 def test_bad_input_raises_and_leaves_no_artifact(roots, case, message):
@@ -445,3 +471,143 @@ def test_demo_view_is_the_frame_as_stored_and_as_ingested(tmp_path):
     assert np.array_equal(view, small)
     moved = demo.view(cfg, f.R_world_from_cam_33, f.centre_3 + [0.1, 0, 0], small.shape[1::-1])
     assert not np.array_equal(moved, small)
+
+
+def _ingest(scene: str):
+    """IngestScene run as the pipeline runs it; returns its manifest's figures and frames."""
+    from tasks.ingest import IngestScene
+
+    t = IngestScene(scene=scene)
+    assert luigi.build([t], local_scheduler=True, log_level="WARNING")
+    fs = datasets.frame_set(dc.read_table(t.artifact_dir / "frames.parquet", dc.FRAMES),
+                            t.artifact_dir)  # fmt: skip
+    return dc.read_manifest(t.artifact_dir / "manifest.json")["figures"], fs
+
+
+def test_every_image_format_and_suffix_case_is_read_and_other_files_listed(roots):
+    data, _ = roots
+    d = data / "formats"
+    write_ace(d, poses(6))
+    rgb = d / "train" / "rgb"
+    for i, suffix in zip((1, 2, 3, 4), (".tif", ".JPG", ".Jpg", ".webp")):
+        src = rgb / f"f{i:03d}.color.png"
+        cv2.imwrite(str(src.with_suffix(suffix)), cv2.imread(str(src)))
+        src.unlink()
+    (rgb / "notes.txt").write_text("capture notes")
+    figures, fs = _ingest("formats")
+    assert len(fs) == 6 and figures["train_frames"] == 5
+    assert figures["ignored_files"] == ["train/rgb/notes.txt"]
+
+
+def test_grey_16_bit_and_rgba_images_follow_the_documented_rule(tmp_path):
+    rng = np.random.default_rng(0)
+    grey = rng.integers(0, 256, (H, W), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "grey.png"), grey)
+    np.testing.assert_array_equal(datasets.read_source_rgb(tmp_path / "grey.png"),
+                                  np.repeat(grey[..., None], 3, 2))  # fmt: skip
+    deep = rng.integers(0, 65536, (H, W, 3), dtype=np.uint16)
+    deep[0, 0] = [0, 257 * 128, 65535]
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    out = datasets.read_source_rgb(tmp_path / "deep.png")
+    np.testing.assert_array_equal(out, np.round(deep[..., ::-1] / 257).astype(np.uint8))
+    assert out[0, 0].tolist() == [255, 128, 0]  # BGR on disk, RGB out
+    bgra = rng.integers(0, 256, (H, W, 4), dtype=np.uint8)
+    bgra[0, 0] = [10, 20, 30, 0]  # transparent: white
+    bgra[0, 1] = [10, 20, 30, 255]  # opaque: as stored
+    bgra[0, 2] = [0, 0, 0, 51]  # 20% black over white
+    cv2.imwrite(str(tmp_path / "rgba.png"), bgra)
+    out = datasets.read_source_rgb(tmp_path / "rgba.png")
+    assert out[0, 0].tolist() == [255, 255, 255] and out[0, 1].tolist() == [30, 20, 10]
+    assert out[0, 2].tolist() == [204, 204, 204]
+
+
+def test_exif_orientation_is_ignored_and_reported(roots):
+    from PIL import Image
+
+    data, _ = roots
+    d = data / "phone"
+    write_ace(d, poses(6))
+    src = sorted((d / "train" / "rgb").glob("*.png"))[0]
+    stored = cv2.cvtColor(cv2.imread(str(src)), cv2.COLOR_BGR2RGB)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 CW to display"
+    jpg = src.with_suffix(".jpg")
+    Image.fromarray(stored).save(jpg, quality=100, exif=exif)
+    src.unlink()
+    assert datasets.exif_orientation(jpg) == 6
+    figures, fs = _ingest("phone")
+    assert figures["exif_orientation_ignored"] == ["train/f001.color"]
+    i = fs.frame_ids.index("train/f001.color")
+    assert fs.image(i).shape == (48, 64, 3)  # landscape as stored (tiny: 64 px), not turned
+    want = cv2.cvtColor(cv2.imread(str(jpg), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION),
+                        cv2.COLOR_BGR2RGB)  # fmt: skip
+    frame = next(f for f in datasets.load_scene(d).frames if f.frame_id == "train/f001.color")
+    np.testing.assert_array_equal(datasets.load_image(frame), want)
+
+
+@pytest.mark.parametrize(
+    "layout,edit,message",
+    [
+        ("transforms", lambda m: m["frames"][1].pop("file_path"), "frame 1 has no file_path"),
+        ("transforms", lambda m: m["frames"][2].pop("transform_matrix"),
+         "frame 2 has no transform_matrix"),
+        ("transforms", lambda m: m["frames"][0].update(transform_matrix=[["a"] * 4] * 4),
+         "frame 0 transform_matrix is not numeric"),
+        ("middlebury", None, r"line 3 \(f001.png\): a field is not a number"),
+    ],
+)  # fmt: skip
+def test_malformed_fields_name_the_file_and_the_field(roots, layout, edit, message):
+    from tasks.ingest import IngestScene
+
+    data, _ = roots
+    d = data / "bad"
+    WRITERS[layout](d, poses(6))
+    if layout == "transforms":
+        meta = json.loads((d / "transforms.json").read_text())
+        edit(meta)
+        (d / "transforms.json").write_text(json.dumps(meta))
+    else:
+        lines = (d / "scene_par.txt").read_text().splitlines()
+        lines[2] = lines[2].replace(lines[2].split()[5], "x1.0", 1)
+        (d / "scene_par.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(datasets.SceneError, match=message):
+        IngestScene(scene="bad").run()
+
+
+def test_ace_files_pair_by_name_not_by_order(tmp_path):
+    ps = poses(6)
+    write_ace(tmp_path, ps)
+    # names that sort differently in each folder still pair by frame
+    rgb = tmp_path / "train" / "rgb"
+    (rgb / "f003.color.png").rename(rgb / "f003.zz.png")
+    scene = datasets.read_ace(tmp_path)
+    for f in scene.frames:
+        i = int(f.frame_id.split("/")[1][1:4])
+        np.testing.assert_allclose(f.centre_3, ps[i][1], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "lines,message",
+    [
+        ("* 70 70 90 30\n", r"a.png \(intrinsics from .*\): principal point \(90, 30\) lies "),
+        ("* 70 70 40 -2\n", "principal point"),
+        ("* 0.01 0.01 40 30\n", "fx=0.01 px gives a 179.97 deg field of view over 80 px"),
+        ("* 5000 5000 40 30\n", "fx=5000 px gives a 0.92 deg field of view"),
+    ],
+)
+def test_implausible_query_intrinsics_are_refused(tmp_path, lines, message):
+    d = _query_folder(tmp_path / "q", lines, ("a.png",))
+    with pytest.raises(datasets.SceneError, match=message):
+        datasets.read_query_folder(d)
+
+
+def test_a_demo_of_another_preset_is_regenerated_by_ingest(roots):
+    data, _ = roots
+    other = demo.DemoConfig(width=48, height=36, frames_per_sequence=6, query_frames=2)
+    demo.generate(data / "demo", other)
+    from nacr_core import presets
+
+    tiny = presets.resolve("tiny", "demo", demo.DemoConfig)
+    figures, fs = _ingest("demo")
+    assert demo.config_of(data / "demo") == tiny
+    assert figures["train_frames"] == tiny.mapping_sequences * tiny.frames_per_sequence
