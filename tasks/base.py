@@ -29,6 +29,7 @@ import luigi
 import torch
 
 from data_contracts import ContractError, read_manifest, validate_manifest
+from nacr_core.presets import PRESETS
 
 log = logging.getLogger("nacr")
 if not log.handlers:  # progress lines of long stages reach the terminal under luigi
@@ -55,14 +56,35 @@ class nacr(luigi.Config):  # noqa: N801 - the section name in luigi.cfg is [nacr
 
 def settings() -> dict[str, str]:
     """[nacr] from luigi.cfg, overridden by NACR_DATA_ROOT / NACR_ARTIFACT_ROOT / NACR_PRESET /
-    NACR_THREADS."""
+    NACR_THREADS; a bad preset or thread count raises an error naming where it was set."""
     cfg = nacr()
-    return {
-        "data_root": os.environ.get("NACR_DATA_ROOT", cfg.data_root),
-        "artifact_root": os.environ.get("NACR_ARTIFACT_ROOT", cfg.artifact_root),
-        "preset": os.environ.get("NACR_PRESET", cfg.preset),
-        "threads": os.environ.get("NACR_THREADS", str(cfg.threads)),
-    }
+    out, source = {}, {}
+    for key in ("data_root", "artifact_root", "preset", "threads"):
+        env = f"NACR_{key.upper()}"
+        out[key] = os.environ.get(env, str(getattr(cfg, key)))
+        source[key] = env if env in os.environ else f"luigi.cfg [nacr] {key}"
+    if out["preset"] not in PRESETS:
+        raise ValueError(f"{source['preset']}: unknown preset {out['preset']!r}; known: "
+                         f"{', '.join(sorted(PRESETS))}")  # fmt: skip
+    if not out["threads"].isdigit():
+        raise ValueError(f"{source['threads']}: {out['threads']!r} is not a thread count (an "
+                         "integer >= 0; 0: every core)")  # fmt: skip
+    return out
+
+
+def check_scene_name(name: str) -> str:
+    """A scene name is one folder name under the data and artifact roots: not empty, no path
+    separator, not `.` or `..` (so it cannot escape the artifact root); spaces are fine."""
+    if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
+        raise ValueError(f"scene name {name!r}: must be one folder name (no '/', not '.' or '..')")
+    return name
+
+
+class SceneParameter(luigi.Parameter):
+    """The scene name, checked wherever a task is made (command line or code)."""
+
+    def normalize(self, x):
+        return check_scene_name(str(x))
 
 
 def _sha256(path: Path) -> str:
@@ -93,7 +115,7 @@ class ArtifactTask(luigi.Task):
     (the resolved component config, part of the version) and ``fingerprint()``.
     """
 
-    scene = luigi.Parameter(description="scene name under the data root")
+    scene = SceneParameter(description="scene name under the data root")
     preset = luigi.Parameter(default="", description="preset name; empty: [nacr] preset")
     device = luigi.Parameter(
         default="",
@@ -182,6 +204,7 @@ class ArtifactTask(luigi.Task):
             log.warning("%s: %s; rebuilding", self.artifact_dir, problem)
             quarantine(self.artifact_dir)
             return False
+        repair_latest(self.stage_dir, self.version())
         return True
 
     # ------------------------------------------------------------------ run
@@ -195,7 +218,10 @@ class ArtifactTask(luigi.Task):
         try:
             self.stage_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise OSError(f"{self.stage_dir}: cannot create the artifact directory ({e})") from e
+            raise OSError(
+                f"{self.stage_dir}: cannot create the artifact directory ({e}); the artifact "
+                "root is set by NACR_ARTIFACT_ROOT or luigi.cfg [nacr] artifact_root"
+            ) from e
         # One builder per stage and scene at a time: a second run (cron firing again) waits
         # here, then finds the version complete instead of building it twice.
         with stage_lock(self.stage_dir):
@@ -211,7 +237,10 @@ class ArtifactTask(luigi.Task):
         try:
             tmp.mkdir()
         except OSError as e:
-            raise OSError(f"{tmp}: cannot write to the artifact root ({e})") from e
+            raise OSError(
+                f"{tmp}: cannot write to the artifact root ({e}); it is set by "
+                "NACR_ARTIFACT_ROOT or luigi.cfg [nacr] artifact_root"
+            ) from e
         started, t0 = dt.datetime.now(dt.UTC), time.time()
         peak = PeakMemory()
         log.info(
@@ -219,7 +248,10 @@ class ArtifactTask(luigi.Task):
         )
         try:
             with peak:
-                figures = self.build(tmp) or {}
+                try:
+                    figures = self.build(tmp) or {}
+                except OSError as e:  # disk full, quota, I/O error: say where it was writing
+                    raise OSError(e.errno, f"{tmp}: writing the artifact failed: {e}") from e
             manifest = {
                 "stage": self.get_task_family(),
                 "scene": self.scene,
@@ -307,6 +339,26 @@ class PeakMemory:
         self.peak_mb = float(max(self.peak_mb, self.rss_mb()))
 
 
+def repair_latest(stage_dir: Path, version: str) -> None:
+    """Point `latest` at `version` (complete) where it names no complete version or one that
+    finished earlier: a run killed between committing a version and moving `latest` leaves
+    it behind, and the next run finds the version complete and builds nothing."""
+    link = stage_dir / "latest"
+    current = stage_dir / os.readlink(link) if link.is_symlink() else None
+    if current is not None and current.name == version:
+        return
+
+    def finished(d: Path) -> str | None:
+        try:
+            return read_manifest(d / "manifest.json")["finished"]
+        except (ContractError, KeyError):
+            return None
+
+    old = finished(current) if current is not None else None
+    if old is None or old < (finished(stage_dir / version) or ""):
+        set_latest(stage_dir, version)
+
+
 def set_latest(stage_dir: Path, version: str) -> None:
     link = stage_dir / "latest"
     tmp = stage_dir / f".latest-{uuid.uuid4().hex[:8]}"
@@ -330,12 +382,18 @@ def verify_artifact(artifact_dir: Path) -> str | None:
 
 
 def quarantine(artifact_dir: Path) -> None:
-    """Move a broken artifact aside (never delete evidence) so that it is rebuilt."""
+    """Move a broken artifact aside (never delete evidence) so that it is rebuilt. A move
+    that fails raises: the broken directory must not stay where a rebuild would find it."""
     target = artifact_dir.with_name(f".broken-{artifact_dir.name}-{uuid.uuid4().hex[:6]}")
     try:
         os.rename(artifact_dir, target)
-    except OSError:
+    except FileNotFoundError:  # another run moved it aside first
         pass
+    except OSError as e:
+        raise OSError(
+            f"{artifact_dir}: broken artifact could not be moved aside to {target.name} ({e}); "
+            "remove it by hand"
+        ) from e
 
 
 def _fsync_dir(path: Path) -> None:

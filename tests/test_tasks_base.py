@@ -162,3 +162,127 @@ def test_threads_setting_caps_torch_threads(roots, monkeypatch):
     finally:
         torch.set_num_threads(before)
     assert seen == [1]
+
+
+@pytest.mark.parametrize(
+    "name,value,message",
+    [
+        ("NACR_THREADS", "-1", "NACR_THREADS: '-1' is not a thread count"),
+        ("NACR_THREADS", "two", "NACR_THREADS: 'two' is not a thread count"),
+        ("NACR_PRESET", "fast", "NACR_PRESET: unknown preset 'fast'"),
+    ],
+)
+def test_bad_setting_names_its_variable(roots, monkeypatch, name, value, message):
+    monkeypatch.setenv(name, value)
+    with pytest.raises(ValueError, match=message):
+        run_task = Source(scene="s")
+        run_task.run()
+
+
+def test_zero_threads_means_every_core(roots, monkeypatch):
+    from tasks.base import settings
+
+    monkeypatch.setenv("NACR_THREADS", "0")
+    assert settings()["threads"] == "0"
+
+
+def test_unknown_preset_in_luigi_cfg_names_the_key(roots, monkeypatch):
+    from tasks.base import settings
+
+    monkeypatch.delenv("NACR_PRESET")
+    luigi.configuration.get_config().set("nacr", "preset", "fast")
+    try:
+        with pytest.raises(ValueError, match=r"luigi.cfg \[nacr\] preset: unknown preset 'fast'"):
+            settings()
+    finally:
+        luigi.configuration.get_config().remove_option("nacr", "preset")
+
+
+@pytest.mark.parametrize("name", ["../escape", "/abs", "a/b", "..", ".", ""])
+def test_scene_names_that_leave_the_artifact_root_are_refused(roots, name):
+    with pytest.raises(ValueError, match="must be one folder name"):
+        Source(scene=name)
+
+
+def test_scene_name_with_a_space_works(roots):
+    t = Source(scene="my scene")
+    assert run(t) and (t.artifact_dir / "data.txt").read_text() == "xxx"
+    assert t.artifact_dir.parent.parent.name == "my scene"
+
+
+def test_quarantine_that_cannot_move_fails_loudly(roots, monkeypatch):
+    import tasks.base as base
+
+    t = Source(scene="s")
+    assert run(t)
+    (t.artifact_dir / "data.txt").write_text("tampered")
+
+    def refuse(src, dst):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(base.os, "rename", refuse)
+    with pytest.raises(OSError, match="could not be moved aside"):
+        t.complete()
+
+
+def test_disk_full_names_the_path_and_leaves_nothing_complete(roots):
+    import errno
+
+    class Full(ArtifactTask):
+        def build(self, out_dir):
+            (out_dir / "part.bin").write_bytes(b"x")
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    t = Full(scene="s")
+    with pytest.raises(OSError, match=r"\.tmp-.*writing the artifact failed.*No space left") as e:
+        t.run()
+    assert e.value.errno == errno.ENOSPC
+    assert not t.complete()
+    assert [p.name for p in t.stage_dir.iterdir()] == [".lock"]
+
+
+def test_latest_catches_up_after_a_kill_between_commit_and_latest(roots, monkeypatch):
+    import tasks.base as base
+
+    old = Source(scene="s", size=3)
+    assert run(old)
+    luigi.task_register.Register.clear_instance_cache()
+    new = Source(scene="s", size=4)
+
+    def killed(stage_dir, version):
+        raise KeyboardInterrupt  # the process dies after the rename, before `latest` moves
+
+    with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(base, "set_latest", killed)
+        new.run()
+    assert (new.stage_dir / "latest").resolve() == old.artifact_dir.resolve()  # stale
+    luigi.task_register.Register.clear_instance_cache()
+    CALLS.clear()
+    assert run(Source(scene="s", size=4))
+    assert CALLS == []  # complete: nothing rebuilt
+    assert (new.stage_dir / "latest").resolve() == new.artifact_dir.resolve()
+    # asking for the older version again leaves `latest` at the newest
+    luigi.task_register.Register.clear_instance_cache()
+    assert run(Source(scene="s", size=3))
+    assert (new.stage_dir / "latest").resolve() == new.artifact_dir.resolve()
+
+
+def test_retention_keeps_broken_copies_unless_asked_and_reports_failures(
+    roots, monkeypatch, capsys
+):
+    from pipeline import gc
+
+    _, art = roots
+    old, new = Source(scene="s", size=3), Source(scene="s", size=4)
+    assert run(old) and run(new)
+    broken = new.stage_dir / ".broken-0123456789ab-abcdef"
+    broken.mkdir()
+    with monkeypatch.context() as m:
+        m.setattr(gc.shutil, "rmtree", lambda p: (_ for _ in ()).throw(PermissionError(13, "no")))
+        assert gc.main(["--keep", "1", "--artifact-root", str(art)]) == 1
+    assert f"could not remove {old.artifact_dir}" in capsys.readouterr().out
+    assert old.artifact_dir.exists()
+    assert gc.main(["--keep", "1", "--artifact-root", str(art)]) == 0
+    assert not old.artifact_dir.exists() and broken.exists() and new.complete()
+    assert gc.main(["--keep", "1", "--artifact-root", str(art), "--remove-broken"]) == 0
+    assert not broken.exists() and new.complete()
