@@ -9,13 +9,17 @@ poses moved and turned by known amounts, and how much of the move and turn it fo
 
     python -m bench.fit [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
                         [--frames 30] [--stage TrainStage2]
-                        [--train '{"steps": 5000}' ...] [--seed 0]
+                        [--train '{"steps": 5000}' ...] [--seed 0 ...]
+                        [--regressor '{"backbone": "xfeat"}' ...]
                         [--probe '{"move": 0.2, "turn": 0}' ...]
 
 With no --train: the map's regressor of --stage (under <out>, built where absent).
 Each --train variant (TrainConfig fields over the preset's stage1) trains Stage 1 alone from
-the map's inputs with --seed, so that variants differ only in those fields. Prints JSON lines
-(per scene and variant) and a table.
+the map's inputs with each --seed and each --regressor (RegressorConfig fields over the
+preset's, e.g. another backbone), so that variants differ only in those fields. Each row
+gives the queries' medians and recalls at 2% / 2 deg and 5% / 5 deg, CRR seconds a query, the
+training time and the peak resident memory of this process. Prints JSON lines (per scene and
+variant) and a table.
 """
 
 from __future__ import annotations
@@ -32,28 +36,35 @@ import numpy as np
 from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import demo, localize, metrics, presets, refine, regressor, training
 from nacr_core import geometry as geo
+from tasks.base import PeakMemory
 
 
 def crr_summary(model, fs, idx, scale: float, config) -> dict:
-    """Median CRR rotation (deg), translation and its part along the viewing axis (fractions
-    of scale) over frames idx."""
-    Rs, cs = [], []
+    """CRR over frames idx: `pose_summary` and the seconds a query (image read excluded)."""
+    Rs, cs, seconds = [], [], 0.0
     for i in idx:
-        loc = localize.localize(
-            model, fs.image(i), fs.K_N33[i], scale, config, np.random.default_rng(0)
-        )
+        img = fs.image(i)
+        t0 = time.perf_counter()
+        loc = localize.localize(model, img, fs.K_N33[i], scale, config, np.random.default_rng(0))
+        seconds += time.perf_counter() - t0
         Rs.append(loc.R_world_from_cam_33)
         cs.append(loc.centre_3)
-    return pose_summary(fs, idx, Rs, cs, scale)
+    return {**pose_summary(fs, idx, Rs, cs, scale), "s_per_query": seconds / max(len(idx), 1)}
 
 
 def pose_summary(fs, idx, Rs, cs, scale: float) -> dict:
     """Median rotation (deg), translation and its part along the viewing axis (fractions of
-    scale) of poses Rs, cs against frames idx's true poses."""
+    scale) of poses Rs, cs against frames idx's true poses, and the recalls at 2% / 2 deg and
+    5% / 5 deg."""
     err = metrics.pose_errors([fs.frame_ids[i] for i in idx], Rs, cs, fs.R_N33[idx],
                               fs.centres_N3[idx])  # fmt: skip
     s = metrics.summarise(err, scale, False, 0.0)
-    return {k: s[f"median_{k}"] for k in ("rot_deg", "trans_rel", "trans_along_rel")}
+    out = {k: s[f"median_{k}"] for k in ("rot_deg", "trans_rel", "trans_along_rel")}
+    return {
+        **out,
+        "recall_2pct_2deg": s["recall_2pct_2deg"],
+        "recall_5pct_5deg": s["recall_5pct_5deg"],
+    }
 
 
 def nearest_pose_summary(fs, train, test, scale: float) -> dict:
@@ -110,8 +121,8 @@ def probe_summary(model, fs, idx, scale: float, config, demo_config, move: float
             "move_followed": median(f_move), "turn_followed": median(f_turn)}  # fmt: skip
 
 
-def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stage: str,
-              probes=()):  # fmt: skip
+def run_scene(scene, preset, out: Path, variants, seeds, n_frames: int, stage: str,
+              probes=(), regressors=({},)):  # fmt: skip
     import pipeline
 
     with roots(data_root_for(scene, out), out / "artifacts", preset):
@@ -131,19 +142,27 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
         if probes and demo_config is None:
             print(f"--probe: {scene} is not the demo room; no probes", file=sys.stderr)
         rows = []
-        for overrides in variants or [None]:
+        runs = [(None, None, None)] if variants is None else [
+            (reg, overrides, seed) for reg in regressors for overrides in variants for seed in seeds
+        ]  # fmt: skip
+        for reg, overrides, seed in runs:
             t0 = time.time()
+            peak = PeakMemory()
             if overrides is None:
                 model = regressor.RayRegressor.load(final.artifact_dir / "regressor.pt")
                 label, dir_err = f"map ({stage})", None
             else:
-                model = stage1.initial_model(fs, real)
-                log = training.train(
-                    model, real, syn, dataclasses.replace(base, **overrides), seed=seed,
-                    progress=lambda msg: print(f"  {scene}: {msg}", file=sys.stderr, flush=True),
-                )  # fmt: skip
-                label = f"stage1 {json.dumps(overrides, sort_keys=True)} seed {seed}"
+                config = dataclasses.replace(stage1.regressor_config(), **reg)
+                with peak:
+                    model = stage1.initial_model(fs, real, config)
+                    log = training.train(
+                        model, real, syn, dataclasses.replace(base, **overrides), seed=seed,
+                        progress=lambda m: print(f"  {scene}: {m}", file=sys.stderr, flush=True),
+                    )  # fmt: skip
+                label = (f"stage1 {json.dumps({**reg, **overrides}, sort_keys=True)} "
+                         f"seed {seed}")  # fmt: skip
                 dir_err = [r["value"] for r in log if r["metric"] == "dir_err_deg"][-1]
+            train_s = time.time() - t0
             mapping = crr_summary(model, fs, spread, scale, cfg)
             patch_err = training.centre_rays_error(model, training.images_from(fs, spread))
             queries = crr_summary(model, fs, test, scale, cfg)
@@ -163,6 +182,11 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
                     "query_rot_deg": queries["rot_deg"],
                     "query_trans_rel": queries["trans_rel"],
                     "query_trans_along_rel": queries["trans_along_rel"],
+                    "query_recall_2pct_2deg": queries["recall_2pct_2deg"],
+                    "query_recall_5pct_5deg": queries["recall_5pct_5deg"],
+                    "crr_s_per_query": queries["s_per_query"],
+                    "train_s": None if overrides is None else round(train_s, 1),
+                    "train_peak_rss_mb": None if overrides is None else round(peak.peak_mb),
                     "nearest_rot_deg": nearest["rot_deg"],
                     "nearest_trans_rel": nearest["trans_rel"],
                 }
@@ -170,7 +194,7 @@ def run_scene(scene, preset, out: Path, variants, seed: int, n_frames: int, stag
             print(json.dumps(rows[-1]), flush=True)
             for p in probes if demo_config else ():
                 pr = probe_summary(model, fs, spread, scale, cfg, demo_config, p.get("move", 0.0),
-                                   p.get("turn", 0.0), seed)  # fmt: skip
+                                   p.get("turn", 0.0), seed or 0)  # fmt: skip
                 rows.append({"bench": "fit-probe", "scene": scene, "variant": label, **pr})
                 print(json.dumps(rows[-1]), flush=True)
         return rows
@@ -180,7 +204,9 @@ def main(argv=None) -> list[dict]:
     ap = scene_parser(__doc__)
     ap.add_argument("--frames", type=int, default=30, help="mapping images evaluated")
     ap.add_argument("--train", action="append", type=json.loads, default=None)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, action="append", default=None, help="default: 0")
+    reg_help = 'RegressorConfig fields over the preset\'s, e.g. \'{"backbone": "xfeat"}\''
+    ap.add_argument("--regressor", action="append", type=json.loads, default=None, help=reg_help)
     ap.add_argument("--stage", default="TrainStage2", choices=["TrainStage1", "TrainStage2"])
     probe_help = 'demo only: e.g. \'{"move": 0.2, "turn": 0}\' (see probe_summary)'
     ap.add_argument("--probe", action="append", type=json.loads, default=[], help=probe_help)
@@ -188,11 +214,13 @@ def main(argv=None) -> list[dict]:
     rows = []
     for scene in present(args.scenes):
         rows += run_scene(
-            scene, args.preset, args.out, args.train, args.seed, args.frames, args.stage,
-            args.probe,
+            scene, args.preset, args.out, args.train, args.seed or [0], args.frames, args.stage,
+            args.probe, args.regressor or [{}],
         )  # fmt: skip
     keys = ["scene", "variant", "mapping_rot_deg", "mapping_trans_rel", "query_rot_deg",
-            "query_trans_rel", "nearest_rot_deg", "nearest_trans_rel", "seconds"]  # fmt: skip
+            "query_trans_rel", "query_recall_2pct_2deg", "query_recall_5pct_5deg",
+            "nearest_rot_deg", "nearest_trans_rel", "crr_s_per_query", "train_s",
+            "train_peak_rss_mb"]  # fmt: skip
     print("\n" + table([r for r in rows if r["bench"] == "fit"], keys))
     probe_rows = [r for r in rows if r["bench"] == "fit-probe"]
     if probe_rows:

@@ -69,7 +69,9 @@ class _RegressorStage(ArtifactTask):
     single_stage = luigi.BoolParameter(default=False, description="L_R from the start")
     mu = luigi.FloatParameter(default=-1.0, description="rendering-loss weight; <0: preset")
     backbone = luigi.Parameter(default="", description="backbone; empty: preset")
-    backbone_weights = luigi.Parameter(default="", description="DA3 checkpoint file (da3)")
+    backbone_weights = luigi.Parameter(
+        default="", description="backbone checkpoint file (da3: required; xfeat: the packaged one)"
+    )
     bf16 = luigi.OptionalBoolParameter(
         default=None,
         description="cnn backbone in bfloat16 (true/false); unset: the preset's "
@@ -181,8 +183,9 @@ class TrainStage1(_RegressorStage):
     def requires(self):
         return self.inputs()
 
-    def initial_model(self, ingest, real) -> regressor.RayRegressor:
-        """The untrained regressor, conditioned on the selected reference views."""
+    def initial_model(self, ingest, real, config=None) -> regressor.RayRegressor:
+        """The untrained regressor, conditioned on the selected reference views (`config`:
+        another RegressorConfig than this stage's, for benchmarks)."""
         refs = (
             dc.read_table(
                 self.upstream_dir("SelectReferenceViews") / "references.parquet", dc.REFERENCES
@@ -194,7 +197,7 @@ class TrainStage1(_RegressorStage):
         return training.make_model(
             real,
             np.array([train_ids.index(r) for r in refs]),
-            self.regressor_config(),
+            config or self.regressor_config(),
             self.torch_device,
         )
 

@@ -83,6 +83,19 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     assert math.isfinite(stored["mapping_patch_dir_err_deg"])
     assert stored["mapping_patch_dir_err_deg"] != other["mapping_patch_dir_err_deg"]
 
+    # backbones and seeds side by side: one row each, with recalls, CRR time and memory
+    xfeat = json.dumps({"backbone": "xfeat", "trainable_blocks": 1})
+    rows = fit.main([*common, "--train", '{"steps": 4}', "--seed", "0", "--seed", "1",
+                     "--regressor", "{}", "--regressor", xfeat])  # fmt: skip
+    assert [r["variant"] for r in rows] == [
+        f"stage1 {json.dumps({**reg, 'steps': 4}, sort_keys=True)} seed {seed}"
+        for reg in ({}, json.loads(xfeat)) for seed in (0, 1)
+    ]  # fmt: skip
+    assert len({r["mapping_patch_dir_err_deg"] for r in rows}) == 4
+    for r in rows:
+        assert 0 <= r["query_recall_2pct_2deg"] <= r["query_recall_5pct_5deg"] <= 1
+        assert r["crr_s_per_query"] > 0 and r["train_s"] > 0 and r["train_peak_rss_mb"] > 50
+
 
 def test_benches_skip_absent_scenes_and_say_so(tmp_path, monkeypatch, capsys):
     (tmp_path / "fox").mkdir()

@@ -8,14 +8,15 @@ import torch
 from nacr_core import regressor, training
 from nacr_core.vit import DA3Vit, VitConfig, rope_2d
 
-da3 = pytest.importorskip(
-    "depth_anything_3.model.dinov2.dinov2",
-    reason="depth-anything-3 is installed by .ci/run (pip install --no-deps depth-anything-3 "
-    "einops omegaconf addict)",
-)
-
 
 def reference_net():
+    """The depth-anything-3 package's DINOv2 with random weights (the parity reference).
+    The README's set-up command installs the package (its model code only)."""
+    da3 = pytest.importorskip(
+        "depth_anything_3.model.dinov2.dinov2",
+        reason="pip install --no-deps depth-anything-3==0.1.1 einops omegaconf addict "
+        "(the README's set-up command)",
+    )
     torch.manual_seed(0)
     net = da3.DinoV2(
         name="vits",
