@@ -60,7 +60,18 @@ def evaluate_poses(fs, poses: dict, metric: bool):
         fs.centres_N3[test],
     )
     secs = float(np.mean([poses[f][3]["seconds"] for f in fids])) if fids else 0.0
-    return e, metrics.summarise(e, geo.scene_scale(fs.centres_N3[train]), metric, secs)
+    scale = geo.scene_scale(fs.centres_N3[train])
+    summary = metrics.summarise(e, scale, metric, secs)
+    status = [poses[f][0] for f in fids]
+    summary["status_counts"] = {s: status.count(s) for s in sorted(set(status))}
+    refined = [j for j, s in enumerate(status) if s == "refined"]
+    if "kept_unrefined" in status:  # NPR: its medians over the queries it refined, beside
+        sub = metrics.PoseErrors(  # those over every query
+            [fids[j] for j in refined], e.rot_deg[refined], e.trans[refined],
+            e.trans_along[refined],
+        )  # fmt: skip
+        summary["refined_only"] = metrics.summarise(sub, scale, metric, secs)
+    return e, summary
 
 
 class _Queries:
@@ -243,7 +254,7 @@ class RefinePoses(_Queries, _RegressorStage):
 class EvaluateScene(_RegressorStage):
     """Errors of CRR and CRR + NPR against the ground truth, metrics.json and report.html."""
 
-    CODE_VERSION = 2  # 2: the translation error along the viewing axis
+    CODE_VERSION = 3
     STAGE = "stage2"
     resources = {}
 
@@ -309,7 +320,7 @@ class EvaluateScene(_RegressorStage):
         metrics.write_report(
             out_dir / "report.html",
             self.scene,
-            {k: v for k, v in summary.items() if isinstance(v, dict)},
+            {m: {k: v for k, v in summary[m].items() if k != "refined_only"} for m in errs},
             errs,
             tracks,
             fs.centres_N3[train],

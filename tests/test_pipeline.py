@@ -38,6 +38,20 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
             "seconds_per_query",
         ):
             assert k in m[method]
+    # the status of every query is counted; NPR's medians over its refined queries alone
+    # are those of the errors table's refined rows
+    errors = dc.read_table(task.artifact_dir / "errors.parquet", dc.ERRORS).to_pylist()
+    for method in ("crr", "npr"):
+        rows = [r for r in errors if r["method"] == method]
+        counts = {s: sum(r["status"] == s for r in rows) for s in {r["status"] for r in rows}}
+        assert m[method]["status_counts"] == counts
+    npr = [r for r in errors if r["method"] == "npr" and r["status"] == "refined"]
+    if m["npr"]["status_counts"].get("kept_unrefined"):
+        only = m["npr"]["refined_only"]
+        assert only["queries"] == len(npr)
+        assert only["median_rot_deg"] == pytest.approx(np.median([r["rot_deg"] for r in npr]))
+    else:
+        assert "refined_only" not in m["npr"]
     rays = dc.read_table(art / "demo/LocalizeQueries/latest/rays.parquet", dc.RAYS)
     assert rays.num_rows == 4 * (64 // 8) * (48 // 8)
     q = dc.read_table(art / "demo/FilterViews/latest/quality.parquet", dc.QUALITY)
@@ -200,3 +214,35 @@ def test_synthetic_proportion_reaches_the_rendered_views(roots):
     ]
     assert slots == [round(0.6 * n_train), round(0.3 * n_train)]
     assert len(frames(rv.artifact_dir)) == slots[0]
+
+
+def test_metrics_separate_npr_queries_kept_unrefined():
+    from types import SimpleNamespace
+
+    from nacr_core import geometry as geo
+    from tasks.localize import evaluate_poses
+
+    n = 6  # frames 0-1 map, 2-5 are queries
+    c = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 1, 1.0]])
+    splits = ["train", "train", "test", "test", "test", "test"]
+    fs = SimpleNamespace(
+        frame_ids=[f"f{i}" for i in range(n)],
+        R_N33=np.stack([np.eye(3)] * n),
+        centres_N3=c,
+        select=lambda s: [i for i in range(n) if splits[i] == s],
+    )
+    off = {"f2": 0.01, "f3": 0.02, "f4": 0.3, "f5": None}  # f4 kept unrefined, f5 failed
+    status = {"f2": "refined", "f3": "refined", "f4": "kept_unrefined", "f5": "failed"}
+    poses = {
+        f: (status[f], None if d is None else np.eye(3),
+            None if d is None else c[int(f[1])] + [d, 0, 0], {"seconds": 1.0})
+        for f, d in off.items()
+    }  # fmt: skip
+    _, m = evaluate_poses(fs, poses, metric=True)
+    assert m["status_counts"] == {"failed": 1, "kept_unrefined": 1, "refined": 2}
+    assert m["queries"] == 4  # every query's median counts the failed one as infinitely off
+    assert m["median_trans"] == pytest.approx((0.02 + 0.3) / 2)
+    scale = geo.scene_scale(c[:2])
+    assert m["refined_only"]["queries"] == 2
+    assert m["refined_only"]["median_trans"] == pytest.approx(0.015)
+    assert m["refined_only"]["median_trans_rel"] == pytest.approx(0.015 / scale)
