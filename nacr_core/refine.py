@@ -23,37 +23,32 @@ class RefineConfig:
     """Lowe ratio-test threshold."""
     sift_contrast: float = 0.02
     """SIFT's contrast threshold (OpenCV's default: 0.04): more keypoints on low-contrast
-    surfaces. Measured at `cpu` (NPR median from the bench maps' CRR poses, 0.04 -> 0.02):
-    demo 0.162 -> 0.141 deg, fox 0.093 deg / 0.30% -> 0.080 deg / 0.23%, temple_ring
-    1.60 deg / 8.4% -> 1.05 deg / 1.6%."""
+    surfaces
+    (docs/EXPERIMENTS.md: NPR settings)."""
     min_inliers: int = 12
     """Fewer PnP inliers than this keeps the previous pose."""
     max_error_px: float = 4.0
-    """RANSAC reprojection threshold in pixels (`cpu`: 1.0). Measured at `cpu` on the same
-    maps and CRR poses (NPR median rot / trans over scale, 4 -> 1.5 -> 1 px): temple_ring
-    0.212 deg / 0.36% -> 0.136 / 0.24% -> 0.127 / 0.20%; fox 0.033 / 0.11% -> 0.034 / 0.10%
-    -> 0.033 / 0.05%; demo 0.134 / 0.38% -> 0.152 / 0.45% -> 0.183 / 0.60%."""
+    """RANSAC reprojection threshold in pixels (`cpu`: 1.0)
+    (docs/EXPERIMENTS.md: NPR settings)."""
     min_accumulation: float = 0.9
     """Rendered opacity below which a keypoint's depth is not trusted."""
     max_depth_step: float = 0.05
     """A keypoint whose 3x3 depth neighbourhood spans more than this fraction of its depth
     (max / min - 1) sits on a depth edge, where a lifted point may land on either surface,
-    and is not lifted (0: off). Measured at `cpu` (NPR median): fox 0.183 deg / 0.47% without,
-    0.112 deg / 0.23% with; temple_ring 2.95 / 8.3% -> 1.46 / 5.3%; demo unchanged."""
+    and is not lifted (0: off)
+    (docs/EXPERIMENTS.md: NPR settings)."""
     anchors: int = 2
     """Mapping frames nearest the estimate matched in the first round (0: renders only;
-    `cpu`: 4). Measured at `cpu` on the same maps and CRR poses (NPR median rot / trans over
-    scale, 2 -> 4): temple_ring 0.103 deg / 0.17% -> 0.054 / 0.08%, fox 0.044 / 0.105% ->
-    0.044 / 0.114%, demo 0.120 / 0.40% -> 0.106 / 0.32%."""
+    `cpu`: 4)
+    (docs/EXPERIMENTS.md: NPR anchors)."""
     retrieval: int = 2
     """Mapping frames with the most SIFT matches to the query, matched as anchors too (0:
     off): they hold where the estimate is too far off for its nearest frames to see what the
     query sees (a CRR pose turned around)."""
     joint_anchors: bool = True
     """Solve every render round's PnP jointly with the anchors' 2D-3D matches, so the rounds
-    against renders keep the real-to-real matches. Measured on fox at `cpu` (NeRF fitted with
-    sparse depth; 9 queries started 3 deg / 3% of scale off): 0.064 deg / 0.15% with, 0.112 /
-    0.23% without (the render rounds alone drift: anchors only, 0.073 / 0.23%)."""
+    against renders keep the real-to-real matches
+    (docs/EXPERIMENTS.md: NPR anchors)."""
     anchor_max_rot_deg: float = 1.5
     """An anchor is trusted only if its rendered depth recovers a neighbouring mapping frame's
     known pose to within this rotation error..."""
@@ -63,22 +58,16 @@ class RefineConfig:
     """An anchor keypoint is lifted only where its NeRF point reprojects within this many
     pixels of the keypoint it matches (SIFT, ratio test) in one of the `anchor_verify_frames`
     mapping frames nearest the anchor, at their known poses (0: every keypoint with reliable
-    depth is lifted; `cpu`: 0.5). Drops the tail of the NeRF's depth error. Measured at `cpu`
-    on the same maps and CRR poses (NPR median rot / trans over scale, off -> 1 -> 0.5 px):
-    temple_ring 0.127 deg / 0.20% -> 0.097 / 0.16% -> 0.084 / 0.11%; fox 0.031 / 0.08% ->
-    0.045 / 0.07% -> 0.035 / 0.11%; demo 0.131 / 0.41% -> 0.112 / 0.39% -> 0.161 / 0.53%."""
+    depth is lifted; `cpu`: 0.5). Drops the tail of the NeRF's depth error
+    (docs/EXPERIMENTS.md: Anchor verification)."""
     anchor_verify_frames: int = 2
     """Mapping frames that verify an anchor's keypoints (at least 1 is used)."""
     anchor_triangulate: float = 0.0
     """> 0: move each verified anchor keypoint along its ray to the depth that its matches in
     the verifying frames give at their known poses (`depth_along_rays`), where one pixel
     there moves that depth by at most this fraction; the NeRF's depth stays elsewhere (0:
-    off; `cpu`: 0.03). Measured at `cpu` on the seventeenth session's bench maps and CRR poses
-    (NPR median rot / trans over scale, off -> 0.01 -> 0.03 -> 0.1): temple_ring 0.119 deg
-    / 0.190% -> 0.059 / 0.098% -> 0.072 / 0.113% -> 0.072 / 0.113%; fox 0.046 / 0.134% ->
-    0.046 / 0.134% -> 0.042 / 0.129% -> 0.035 / 0.109%; demo 0.208 / 0.62% -> 0.208 / 0.62%
-    -> 0.168 / 0.61% -> 0.175 / 0.60%; at 0.1 the demo's and fox's worst queries end further
-    off (docs/EXPERIMENTS.md: Triangulated anchor points)."""
+    off; `cpu`: 0.03)
+    (docs/EXPERIMENTS.md: Triangulated anchor points)."""
 
 
 @dataclass

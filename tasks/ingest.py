@@ -14,7 +14,7 @@ from .base import ArtifactTask, settings
 
 
 class IngestScene(ArtifactTask):
-    CODE_VERSION = 3  # 2: images at the NeRF resolution too; 3: orientation audit
+    CODE_VERSION = 3
 
     def requires(self):
         return None
@@ -64,7 +64,7 @@ class IngestQueries(ArtifactTask):
     `datasets.read_query_folder`) at the scene's working resolution -> queries.parquet +
     images. The folder's content keys the version; its path does not."""
 
-    CODE_VERSION = 2  # 2: images at the NeRF resolution too
+    CODE_VERSION = 2
     queries = luigi.Parameter(description="folder of new query images")
 
     def significant_params(self) -> dict:

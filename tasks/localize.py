@@ -180,7 +180,7 @@ class RefinePoses(_Queries, _RegressorStage):
     # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
     # 10: PnP's RANSAC seeded (reproducible)
     # 11: anchor keypoints verified by neighbouring mapping frames
-    CODE_VERSION = 12  # 12: the anchors' matches solved in one PnP
+    CODE_VERSION = 12
     STAGE = "stage2"
     resources = {}
 

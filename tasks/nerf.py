@@ -31,8 +31,7 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 5  # 2: content-aware normalisation; 3: rays made when drawn; 4: sparse depth;
-    # 5: fused Adam (the same update, other rounding)
+    CODE_VERSION = 5
     resources = {"gpu": 1}
 
     def requires(self):

@@ -168,8 +168,7 @@ class _RegressorStage(ArtifactTask):
 class TrainStage1(_RegressorStage):
     """L_RC + adversarial feature alignment on a 2:1 real:rendered mix."""
 
-    CODE_VERSION = 3  # 2: fused AdamW (the same update, other rounding); 3: adversarial
-    # branch in bfloat16 with the backbone
+    CODE_VERSION = 3
 
     def significant_params(self) -> dict:
         # mu reaches Stage 1 only through its resolved config (with single_stage), which the
@@ -211,7 +210,7 @@ class TrainStage1(_RegressorStage):
 class TrainStage2(_RegressorStage):
     """Stage 1's objective plus mu L_R through the frozen NeRF, at a lower learning rate."""
 
-    CODE_VERSION = 3  # 2: fused AdamW; 3: adversarial branch in bfloat16
+    CODE_VERSION = 3
     STAGE = "stage2"
 
     def requires(self):

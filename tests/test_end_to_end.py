@@ -1,6 +1,8 @@
 """Slow end-to-end run (python -m pytest -m slow): EvaluateScene on the demo at the `cpu`
-preset, whose final poses (CRR + NPR) must beat a naive baseline: the pose of the mapping image
-most similar to the query (mean absolute difference of 32x24 grey thumbnails)."""
+preset from nothing. Its final poses (CRR + NPR) must reach the demo's goals (0.3 deg and 1 cm,
+medians; docs/BENCHMARKS.md has the measured figures) and beat a naive baseline: the pose of
+the mapping image most similar to the query (mean absolute difference of 32x24 grey
+thumbnails)."""
 
 import json
 
@@ -42,8 +44,8 @@ def test_evaluate_demo_beats_the_nearest_image_baseline(roots, monkeypatch):
     m = json.loads((task.artifact_dir / "metrics.json").read_text())
     fs = frames(task.upstream_dir("IngestScene"))
     base_rot, base_trans = nearest_image_baseline(fs)
-    # the product's poses (CRR + NPR) must beat retrieval; CRR alone now does too on the demo
-    # (6.5 deg / 0.115 m in the latest bench, the baseline 8.6 deg / 0.15 m: see the README)
+    assert m["npr"]["median_rot_deg"] <= 0.3, m["npr"]
+    assert m["npr"]["median_trans"] <= 0.01, m["npr"]
     assert m["npr"]["median_rot_deg"] < base_rot, (m["npr"], base_rot)
     assert m["npr"]["median_trans"] < base_trans, (m["npr"], base_trans)
     assert np.isfinite(m["crr"]["median_rot_deg"]) and m["crr"]["queries"] == len(fs.select("test"))
