@@ -7,9 +7,9 @@ gradient flows through the NeRF into the predicted ray.
 
 Gradient decorrelation: each step draws its patches at random from several images (real and
 rendered), so that one step's patches are not one image's correlated neighbourhood. With the
-`da3` backbone, what the frozen blocks compute is cached once per image (ACE's buffer of encoder
-outputs) and only the trainable last blocks and the head run per step; the weights-free `cnn`
-backbone trains whole, so it has nothing frozen to cache.
+`da3` and `xfeat` backbones, what the frozen network computes is cached once per image (ACE's
+buffer of encoder outputs) and only the trainable layers and the head run per step; the
+weights-free `cnn` backbone trains whole, so it has nothing frozen to cache.
 """
 
 from __future__ import annotations
@@ -226,9 +226,11 @@ def train(
 ) -> list[dict]:
     """Train `model` in place for one stage; returns log rows (step, seconds, metric, value).
 
-    `cache_frozen`: with a partly frozen backbone (`da3`), compute the frozen blocks once per
-    image and train the rest on that cache (ACE's buffer of encoder outputs): the same result
-    with less compute per step, so it is an operational switch, not part of any version."""
+    `cache_frozen`: with a partly frozen backbone (`da3`, `xfeat`), compute the frozen part
+    once per image and train the rest on that cache (ACE's buffer of encoder outputs). The
+    cached images are seen as they are: turned views and colour jitter, which would change
+    what the frozen part sees, are not applied. Without them (turn and colour_jitter 0) the
+    cache gives the same result with less compute per step."""
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     model.train()
