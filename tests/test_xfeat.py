@@ -130,3 +130,17 @@ def test_lighterglue_layers_start_from_the_shipped_weights():
     x = torch.randn(2, 3, 48, 64)
     model.eval()
     assert torch.allclose(model.features(x)[0], model.features(x, model.frozen_state(x))[0])
+
+
+def test_a_saved_regressor_needs_not_the_weights_file_it_was_made_from(tmp_path):
+    net = regressor.xfeat_network()
+    state = {k: v * 0.5 if v.is_floating_point() else v for k, v in net.state_dict().items()}
+    torch.save(state, tmp_path / "mine.pt")
+    model = _model(weights=str(tmp_path / "mine.pt")).eval()
+    model.save(tmp_path / "r.pt")
+    (tmp_path / "mine.pt").unlink()
+    again = regressor.RayRegressor.load(tmp_path / "r.pt")
+    w = "block1.0.layer.0.weight"
+    assert torch.equal(again.backbone.net.state_dict()[w], state[w])
+    x = torch.randn(1, 3, 48, 64)
+    assert torch.equal(model.predict(x)[0], again.predict(x)[0])
