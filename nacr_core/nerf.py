@@ -14,12 +14,14 @@ import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import checkpoint as ckpt
 from . import geometry as geo
 
 log = logging.getLogger("nacr")
@@ -622,12 +624,14 @@ def fit(
     progress=None,
     normalised: tuple[np.ndarray, float] | None = None,
     sparse_depth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    checkpoint: Path | None = None,
 ) -> tuple[SceneNerf, list[dict]]:
     """Fit a SceneNerf to the training views (`normalised`: (centre, scale) from
     `normalisation`; default: the cameras' rule). `sparse_depth`: (view index (M,), keypoint
     uv (M, 2), world distance along the unit ray (M,)) of triangulated keypoints, fitted with
-    `depth_loss` at `config.depth_weight`. Returns the model and log rows
-    (step, seconds, metric, value)."""
+    `depth_loss` at `config.depth_weight`. `checkpoint`: a file the fit saves itself to every
+    `checkpoint.interval` steps and resumes from, to the same weights. Returns the model and
+    log rows (step, seconds, metric, value)."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
     torch.manual_seed(seed)
     centre, scale = normalised or normalisation(np.array(train.centres), config)[:2]
@@ -646,9 +650,18 @@ def fit(
     use_depth = sparse_depth is not None and len(sparse_depth[0]) > 0 and config.depth_weight > 0
     if use_depth:
         (progress or log.info)(f"nerf: sparse depth at {len(sparse_depth[0])} keypoints")
-    rows, t0 = [], time.time()
+    rows, t0, start = [], time.time(), 1
+    saved = ckpt.load(checkpoint)
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        sched.load_state_dict(saved["sched"])
+        gen.set_state(saved["gen"])
+        torch.set_rng_state(saved["torch_rng"])
+        rows, start = saved["rows"], saved["step"] + 1
+        (progress or log.info)(f"nerf: resuming from step {saved['step']} ({checkpoint})")
     B = config.rays_per_batch
-    for step in range(1, config.steps + 1):
+    for step in range(start, config.steps + 1):
         pick = torch.randint(0, rays.n, (B,), generator=gen)
         bo, bd, target, bids = rays.rays(pick.numpy())
         if use_depth:  # sparse-depth rays ride in the same batch, after the colour rays
@@ -708,4 +721,8 @@ def fit(
                 )
                 msg += f" held-out PSNR {rows[-1]['value']:.2f}"
             (progress or log.info)(f"{msg} ({el:.0f} s)")
+        if step % ckpt.interval(config.steps) == 0 and step < config.steps:
+            ckpt.save(checkpoint, step, model=model.state_dict(), opt=opt.state_dict(),
+                      sched=sched.state_dict(), gen=gen.get_state(),
+                      torch_rng=torch.get_rng_state(), rows=rows)  # fmt: skip
     return model.eval(), rows

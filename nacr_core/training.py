@@ -17,11 +17,13 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import checkpoint as ckpt
 from . import geometry as geo
 from .regressor import RayRegressor, RegressorConfig, image_tensor
 
@@ -223,6 +225,7 @@ def train(
     nerf=None,
     progress=None,
     cache_frozen: bool = True,
+    checkpoint: Path | None = None,
 ) -> list[dict]:
     """Train `model` in place for one stage; returns log rows (step, seconds, metric, value).
 
@@ -230,7 +233,8 @@ def train(
     once per image and train the rest on that cache (ACE's buffer of encoder outputs). The
     cached images are seen as they are: turned views and colour jitter, which would change
     what the frozen part sees, are not applied. Without them (turn and colour_jitter 0) the
-    cache gives the same result with less compute per step."""
+    cache gives the same result with less compute per step. `checkpoint`: a file the stage
+    saves itself to every `checkpoint.interval` steps and resumes from, to the same weights."""
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     model.train()
@@ -255,9 +259,18 @@ def train(
         (progress or log.info)(
             f"cached the frozen blocks' output of {sum(map(len, tens.values()))} images"
         )
-    rows, t0 = [], time.time()
+    rows, t0, start = [], time.time(), 1
     acc: dict[str, list[float]] = {}
-    for step in range(1, config.steps + 1):
+    saved = ckpt.load(checkpoint)
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        sched.load_state_dict(saved["sched"])
+        rng.bit_generator.state = saved["rng"]
+        torch.set_rng_state(saved["torch_rng"])
+        rows, acc, start = saved["rows"], saved["acc"], saved["step"] + 1
+        (progress or log.info)(f"resuming training from step {saved['step']} ({checkpoint})")
+    for step in range(start, config.steps + 1):
         imgs, Ks, Rs, cs, labels, states = [], [], [], [], [], []
         for s, n, label in sets:
             for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
@@ -341,6 +354,10 @@ def train(
                 + " ".join(f"{k_} {v:.4f}" for k_, v in means.items())
                 + f" ({el:.0f} s)"
             )
+        if step % ckpt.interval(config.steps) == 0 and step < config.steps:
+            ckpt.save(checkpoint, step, model=model.state_dict(), opt=opt.state_dict(),
+                      sched=sched.state_dict(), rng=rng.bit_generator.state,
+                      torch_rng=torch.get_rng_state(), rows=rows, acc=acc)  # fmt: skip
     model.eval()
     return rows
 

@@ -4,7 +4,8 @@
 
 Per scene and stage the N newest complete versions and the one `latest` names are kept, plus
 (transitively) every upstream version they were built from. Abandoned temporary builds
-(`.tmp-*` of a stage nobody holds the lock of) go too. Quarantined `.broken-*` copies are
+(`.tmp-*` of a stage nobody holds the lock of) and their training checkpoints (`.ckpt-*`)
+go too. Quarantined `.broken-*` copies are
 evidence of a corrupted artifact and stay unless `--remove-broken` is given. A path that
 cannot be removed is reported and the exit status is 1.
 """
@@ -54,7 +55,7 @@ def plan(
         for st, vs in by_stage.items():
             remove += [v.path for v in vs if (st, v.version) not in kept]
             stage_dir = sd / st
-            prefixes = (".tmp-", ".broken-") if remove_broken else (".tmp-",)
+            prefixes = (".tmp-", ".ckpt-") + ((".broken-",) if remove_broken else ())
             if not _lock_held(stage_dir):
                 remove += sorted(p for p in stage_dir.iterdir() if p.name.startswith(prefixes))
     return remove

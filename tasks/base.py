@@ -194,6 +194,12 @@ class ArtifactTask(luigi.Task):
     def upstream_dir(self, name: str) -> Path:
         return self.upstream()[name].artifact_dir
 
+    @property
+    def checkpoint_path(self) -> Path:
+        """Where a long stage keeps its training checkpoint while it builds this version: a
+        rerun after a crash resumes from it; a committed build removes it."""
+        return self.stage_dir / f".ckpt-{self.version()}" / "checkpoint.pt"
+
     # ------------------------------------------------------------------ completeness
     def complete(self) -> bool:
         manifest_path = self.artifact_dir / "manifest.json"
@@ -281,6 +287,7 @@ class ArtifactTask(luigi.Task):
                 shutil.rmtree(tmp)
             else:
                 os.rename(tmp, final)
+            shutil.rmtree(self.checkpoint_path.parent, ignore_errors=True)  # no longer needed
             set_latest(self.stage_dir, self.version())
             log.info(
                 "%s[%s] %s: done in %.1f s %s",

@@ -62,6 +62,7 @@ class FitNerf(ArtifactTask):
             held_out=training_views(fs, test) if test else None,
             normalised=(centre, scale),
             sparse_depth=sparse,
+            checkpoint=self.checkpoint_path,
         )
         model.save(out_dir / "nerf.pt")
         write_log(rows, out_dir / "train_log.parquet")

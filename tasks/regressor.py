@@ -159,6 +159,7 @@ class _RegressorStage(ArtifactTask):
             self.torch_device,
             seed=seed_of(self.version()),
             nerf=self.nerf_model(),
+            checkpoint=self.checkpoint_path,
         )
         model.save(out_dir / "regressor.pt")
         write_log(rows, out_dir / "train_log.parquet")

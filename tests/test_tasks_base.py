@@ -286,3 +286,61 @@ def test_retention_keeps_broken_copies_unless_asked_and_reports_failures(
     assert not old.artifact_dir.exists() and broken.exists() and new.complete()
     assert gc.main(["--keep", "1", "--artifact-root", str(art), "--remove-broken"]) == 0
     assert not broken.exists() and new.complete()
+
+
+def test_killed_training_stages_resume_to_the_same_weights(tmp_path, monkeypatch):
+    """FitNerf and TrainStage1 killed right after a checkpoint, run again: they resume from it
+    and commit the weights an uninterrupted run commits."""
+    import torch
+
+    import pipeline
+    from nacr_core import checkpoint as ckpt
+
+    def at(name):
+        monkeypatch.setenv("NACR_DATA_ROOT", str(tmp_path / name / "data"))
+        monkeypatch.setenv("NACR_ARTIFACT_ROOT", str(tmp_path / name / "artifacts"))
+        monkeypatch.setenv("NACR_PRESET", "tiny")
+        luigi.task_register.Register.clear_instance_cache()
+
+    def weights(task, name):
+        blob = torch.load(task.artifact_dir / name, weights_only=True)
+        return blob.get("state", blob)
+
+    at("whole")
+    whole = pipeline.TrainStage1(scene="demo")
+    assert run(whole)
+    want = {
+        "FitNerf": weights(pipeline.FitNerf(scene="demo"), "nerf.pt"),
+        "TrainStage1": weights(whole, "regressor.pt"),
+    }
+    at("killed")
+    t1 = pipeline.TrainStage1(scene="demo")
+    assert run(pipeline.IngestScene(scene="demo"))
+    real_save, resumed = ckpt.save, []
+
+    def save_then_die(path, step, **state):
+        real_save(path, step, **state)
+        raise RuntimeError(f"killed after step {step}")
+
+    real_load = ckpt.load
+    for stage, name in (("FitNerf", "nerf.pt"), ("TrainStage1", "regressor.pt")):
+        task = getattr(pipeline, stage)(scene="demo")
+        if stage == "TrainStage1":
+            assert run(pipeline.FilterViews(scene="demo"))
+            assert run(pipeline.SelectReferenceViews(scene="demo"))
+        with monkeypatch.context() as m:
+            m.setattr(ckpt, "save", save_then_die)
+            with pytest.raises(RuntimeError, match="killed after step"):
+                task.run()
+        assert task.checkpoint_path.is_file() and not task.complete()
+        with monkeypatch.context() as m:
+            m.setattr(ckpt, "load", lambda p: resumed.append(real_load(p)) or resumed[-1])
+            task.run()
+        cfg = task.config()
+        steps = cfg["train"].steps if stage == "TrainStage1" else cfg.steps
+        assert resumed[-1]["step"] == ckpt.interval(steps)  # from the first checkpoint
+        assert not task.checkpoint_path.parent.exists()  # removed once committed
+        got = weights(task, name)
+        assert got.keys() == want[stage].keys()
+        assert all(torch.equal(got[k], want[stage][k]) for k in got), stage
+    assert t1.complete()
