@@ -39,11 +39,11 @@ class RegressorConfig:
     trainable_blocks: int = 2
     """`da3`: the last blocks that train; the rest of the ViT is frozen. `xfeat`: the
     cross-view attention layers over the frozen features."""
-    cross_view: str = "scratch"
-    """`xfeat`: the cross-view layers, `scratch` (our transformer layers, trained with the
-    scene) or `lighterglue` (the first `trainable_blocks` self- and cross-attention layers of
-    LighterGlue, pretrained with XFeat on MegaDepth to match two views, fine-tuned here; their
-    width is 96)."""
+    cross_view: str = "lighterglue"
+    """`xfeat`: the cross-view layers, `lighterglue` (the first `trainable_blocks` self- and
+    cross-attention layers of LighterGlue, pretrained with XFeat on MegaDepth to match two
+    views, fine-tuned here; their width is 96) or `scratch` (our transformer layers, trained
+    with the scene; they generalise worse: docs/EXPERIMENTS.md, Pretrained backbones)."""
     feature_scale: int = 1
     """`xfeat`: the image is upsampled by this factor for the frozen network, whose features
     are then average-pooled back to the patch grid (XFeat was trained on images of about
