@@ -282,6 +282,8 @@ def read_source_rgb(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise SceneError(f"{path}: image cannot be decoded")
+    if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3:  # the common case
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if img.dtype == np.uint16:
         img = np.round(img / 257.0)
     elif img.dtype.kind == "f":
