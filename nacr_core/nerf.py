@@ -651,13 +651,9 @@ def fit(
     if use_depth:
         (progress or log.info)(f"nerf: sparse depth at {len(sparse_depth[0])} keypoints")
     rows, t0, start = [], time.time(), 1
-    saved = ckpt.load(checkpoint)
+    saved = ckpt.resume(checkpoint, model, opt, sched)
     if saved is not None:
-        model.load_state_dict(saved["model"])
-        opt.load_state_dict(saved["opt"])
-        sched.load_state_dict(saved["sched"])
         gen.set_state(saved["gen"])
-        torch.set_rng_state(saved["torch_rng"])
         rows, start = saved["rows"], saved["step"] + 1
         (progress or log.info)(f"nerf: resuming from step {saved['step']} ({checkpoint})")
     B = config.rays_per_batch
@@ -722,7 +718,5 @@ def fit(
                 msg += f" held-out PSNR {rows[-1]['value']:.2f}"
             (progress or log.info)(f"{msg} ({el:.0f} s)")
         if step % ckpt.interval(config.steps) == 0 and step < config.steps:
-            ckpt.save(checkpoint, step, model=model.state_dict(), opt=opt.state_dict(),
-                      sched=sched.state_dict(), gen=gen.get_state(),
-                      torch_rng=torch.get_rng_state(), rows=rows)  # fmt: skip
+            ckpt.save(checkpoint, step, model, opt, sched, gen=gen.get_state(), rows=rows)
     return model.eval(), rows

@@ -261,13 +261,9 @@ def train(
         )
     rows, t0, start = [], time.time(), 1
     acc: dict[str, list[float]] = {}
-    saved = ckpt.load(checkpoint)
+    saved = ckpt.resume(checkpoint, model, opt, sched)
     if saved is not None:
-        model.load_state_dict(saved["model"])
-        opt.load_state_dict(saved["opt"])
-        sched.load_state_dict(saved["sched"])
         rng.bit_generator.state = saved["rng"]
-        torch.set_rng_state(saved["torch_rng"])
         rows, acc, start = saved["rows"], saved["acc"], saved["step"] + 1
         (progress or log.info)(f"resuming training from step {saved['step']} ({checkpoint})")
     for step in range(start, config.steps + 1):
@@ -355,9 +351,8 @@ def train(
                 + f" ({el:.0f} s)"
             )
         if step % ckpt.interval(config.steps) == 0 and step < config.steps:
-            ckpt.save(checkpoint, step, model=model.state_dict(), opt=opt.state_dict(),
-                      sched=sched.state_dict(), rng=rng.bit_generator.state,
-                      torch_rng=torch.get_rng_state(), rows=rows, acc=acc)  # fmt: skip
+            ckpt.save(checkpoint, step, model, opt, sched, rng=rng.bit_generator.state,
+                      rows=rows, acc=acc)  # fmt: skip
     model.eval()
     return rows
 

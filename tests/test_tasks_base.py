@@ -318,8 +318,8 @@ def test_killed_training_stages_resume_to_the_same_weights(tmp_path, monkeypatch
     assert run(pipeline.IngestScene(scene="demo"))
     real_save, resumed = ckpt.save, []
 
-    def save_then_die(path, step, **state):
-        real_save(path, step, **state)
+    def save_then_die(path, step, *loop, **state):
+        real_save(path, step, *loop, **state)
         raise RuntimeError(f"killed after step {step}")
 
     real_load = ckpt.load
