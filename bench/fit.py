@@ -34,7 +34,7 @@ import luigi
 import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
-from nacr_core import demo, localize, metrics, presets, refine, regressor, training
+from nacr_core import anchors, demo, localize, metrics, presets, regressor, training
 from nacr_core import geometry as geo
 from tasks.base import PeakMemory
 
@@ -72,8 +72,8 @@ def nearest_pose_summary(fs, train, test, scale: float) -> dict:
     distance over the scale plus viewing angle, as NPR's anchors): what a perfect image
     retrieval would reach. A regressor no better than this only recognises mapping views."""
     near = [
-        train[refine.nearest_frames(fs.R_N33[i], fs.centres_N3[i], fs.R_N33[train],
-                                    fs.centres_N3[train], scale, 1)[0]]
+        train[anchors.nearest_frames(fs.R_N33[i], fs.centres_N3[i], fs.R_N33[train],
+                                     fs.centres_N3[train], scale, 1)[0]]
         for i in test
     ]  # fmt: skip
     return pose_summary(fs, test, fs.R_N33[near], fs.centres_N3[near], scale)

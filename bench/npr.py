@@ -1,7 +1,9 @@
 """NPR settings compared on one map: each variant refines the same CRR poses with the same
 NeRF (the artifacts that RefinePoses of the scene and preset reads under <out>, as bench.run
-leaves them; built first where absent), so only the refinement settings differ. Prints JSON
-lines (per variant and scene) and a table.
+leaves them; built first where absent), so only the refinement settings differ. A variant
+that changes the anchor index's settings builds its own index in memory (timed). Prints JSON
+lines (per variant and scene: accuracy, NPR seconds a query split into its steps, the index's
+build time and size) and a table.
 
     python -m bench.npr [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
                         [--variant '{"anchor_verify_px": 0}' ...]
@@ -16,10 +18,12 @@ import time
 from pathlib import Path
 
 import luigi
+import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
+from nacr_core import anchors, metrics, nerf, presets, refine
 from nacr_core import geometry as geo
-from nacr_core import metrics, nerf, presets, refine
+from tasks.anchors import read_index
 from tasks.common import frames
 from tasks.localize import read_poses
 
@@ -31,11 +35,15 @@ def map_dirs(scene: str, preset: str, out: Path) -> dict[str, Path]:
 
     with roots(data_root_for(scene, out), out / "artifacts", preset):
         task = pipeline.RefinePoses(scene=scene)
-        names = ("IngestScene", "FitNerf", "LocalizeQueries")
+        names = ("IngestScene", "FitNerf", "BuildAnchorIndex", "LocalizeQueries")
         if not luigi.build([task.requires()[n] for n in names], local_scheduler=True,
                            log_level="WARNING"):  # fmt: skip
             raise RuntimeError(f"could not build the map of {scene}")
         return {n: task.upstream_dir(n) for n in names}
+
+
+def index_size_mb(index_dir: Path) -> float:
+    return sum(p.stat().st_size for p in index_dir.iterdir() if p.is_file()) / 2**20
 
 
 def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict) -> dict:
@@ -44,30 +52,44 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
     model = nerf.SceneNerf.load(dirs["FitNerf"] / "nerf.pt")
     crr = read_poses(dirs["LocalizeQueries"] / "poses.parquet")
     cfg = presets.resolve(preset, "refine", refine.RefineConfig, **overrides)
-    bank = refine.AnchorBank(
-        model, lambda j: fs.nerf_view(train[j]), fs.R_N33[train], fs.centres_N3[train], cfg
-    )
-    Rs, cs, t0 = [], [], time.time()
+    t0 = time.time()
+    if set(overrides) & set(anchors.INDEX_FIELDS):
+        index = anchors.build_index(model, lambda j: fs.nerf_view(train[j]), fs.R_N33[train],
+                                    fs.centres_N3[train], cfg)  # fmt: skip
+        index_s, index_mb = time.time() - t0, None
+    else:
+        index = read_index(dirs["BuildAnchorIndex"])[0]
+        manifest = json.loads((dirs["BuildAnchorIndex"] / "manifest.json").read_text())
+        index_s, index_mb = manifest["duration_s"], index_size_mb(dirs["BuildAnchorIndex"])
+    Rs, cs, steps, t0 = [], [], [], time.time()
     for i in test:
         query, K = fs.nerf_view(i)
         _, R, c, _ = crr[fs.frame_ids[i]]
-        ref, start = refine.refine_query(model, bank, query, K, R, c, cfg)
+        ref, start = refine.refine_query(model, index, query, K, R, c, cfg)
         # as RefinePoses: an unrefined query keeps CRR's pose (`refine.lost`)
         none = refine.lost(ref, start)
         Rs.append(None if none else ref.R_world_from_cam_33)
         cs.append(None if none else ref.centre_3)
+        if ref is not None:
+            steps.append(ref.steps)
     secs = (time.time() - t0) / max(len(test), 1)
     fids = [fs.frame_ids[i] for i in test]
     err = metrics.pose_errors(fids, Rs, cs, fs.R_N33[test], fs.centres_N3[test])
     summary = metrics.summarise(err, geo.scene_scale(fs.centres_N3[train]), False, secs)
+    mean = {k: float(np.mean([s[k] for s in steps])) if steps else None
+            for k in (*refine.STEPS, "renders")}  # fmt: skip
     return {
         "bench": "npr",
         "scene": scene,
         "variant": json.dumps(overrides, sort_keys=True),
         **{k: summary[k] for k in ("queries", "median_rot_deg", "median_trans_rel")},
         "per_query_rot_deg": [round(float(r), 4) for r in err.rot_deg],
-        "anchors_trusted": len(bank.trusted()),
+        "anchors_trusted": int(index.trusted.sum()),
+        "mapping_frames": len(train),
+        "index_s": index_s,
+        "index_mb": index_mb,
         "seconds_per_query": secs,
+        **{f"{k}_s" if k != "renders" else k: v for k, v in mean.items()},
     }
 
 
@@ -81,7 +103,8 @@ def main(argv=None) -> list[dict]:
         for overrides in args.variant or [{}]:
             rows.append(run_variant(scene, dirs, args.preset, overrides))
             print(json.dumps(rows[-1]), flush=True)
-    keys = ["scene", "variant", "median_rot_deg", "median_trans_rel", "seconds_per_query"]
+    keys = ["scene", "variant", "median_rot_deg", "median_trans_rel", "seconds_per_query",
+            *(f"{s}_s" for s in refine.STEPS), "renders", "index_s"]  # fmt: skip
     print("\n" + table(rows, keys))
     return rows
 

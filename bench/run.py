@@ -21,7 +21,7 @@ from pathlib import Path
 import luigi
 import numpy as np
 
-from pipeline import STAGES
+from pipeline import MAP_STAGES, STAGES
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -95,8 +95,8 @@ def run_scene(scene: str, preset: str, out: Path, params: dict | None = None) ->
     for method in ("crr", "npr"):
         for k in METRIC_KEYS:
             row[f"{method}_{k}"] = metrics[method][k]
-    row["map_s"] = sum(stages[s]["duration_s"] for s in STAGES[:7])
-    row["map_peak_mb"] = max(stages[s].get("peak_rss_mb") or 0 for s in STAGES[:7])
+    row["map_s"] = sum(stages[s]["duration_s"] for s in MAP_STAGES)
+    row["map_peak_mb"] = max(stages[s].get("peak_rss_mb") or 0 for s in MAP_STAGES)
     return row
 
 
@@ -188,7 +188,7 @@ def run_scaling(preset: str, out: Path):
                 [pipeline.MapScene(scene="demo")], local_scheduler=True, log_level="WARNING"
             ):
                 raise RuntimeError("MapScene failed in the scaling run")
-            ms = [_manifest(root / "artifacts", "demo", st) for st in STAGES[:7]]
+            ms = [_manifest(root / "artifacts", "demo", st) for st in MAP_STAGES]
         row = {
             "bench": "scaling",
             "preset": preset,

@@ -103,6 +103,7 @@ RAYS = Contract(
 )
 
 POSE_STATUS = ("ok", "failed", "refined", "kept_unrefined")
+NPR_STEPS = ("features", "matching", "pnp", "render")
 POSES = Contract(
     "poses",
     pa.schema(
@@ -115,6 +116,10 @@ POSES = Contract(
             pa.field("mean_confidence", pa.float64(), nullable=True),
             pa.field("seconds", pa.float64(), nullable=False),
             pa.field("note", pa.string(), nullable=True),
+            # NPR's seconds in its steps (features, matching, PnP, whole-image renders) and
+            # how many renders it made; null for CRR's poses.
+            *_f64(*(f"seconds_{s}" for s in NPR_STEPS), nullable=True),
+            pa.field("renders", pa.int32(), nullable=True),
         ]
     ),
     unit_norm=(QUAT,),
@@ -146,6 +151,39 @@ REFERENCES = Contract(
     unit_norm=(QUAT,),
 )
 
+# The anchor index (BuildAnchorIndex): one row per mapping frame...
+ANCHOR_FRAMES = Contract(
+    "anchor_frames",
+    pa.schema(
+        [
+            pa.field("frame_id", pa.string(), nullable=False),
+            *_POSE,
+            # The self-check: the frame's lifted keypoints recover its nearest other frame's
+            # pose to this rotation (deg) and translation over the scene scale; null where
+            # that PnP failed. `trusted`: within the bounds, used as an anchor.
+            *_f64("check_rot_deg", "check_trans_rel", nullable=True),
+            pa.field("trusted", pa.bool_(), nullable=False),
+        ]
+    ),
+    unit_norm=(QUAT,),
+)
+
+# ...and one per keypoint, in frame order; row i's descriptor is row i of descriptors.npy.
+ANCHOR_POINTS = Contract(
+    "anchor_points",
+    pa.schema(
+        [
+            pa.field("frame_id", pa.string(), nullable=False),
+            *_f64("u", "v"),
+            # The world point NPR uses; null where it is not used (the flags say why).
+            *_f64("x", "y", "z", nullable=True),
+            pa.field("depth_ok", pa.bool_(), nullable=False),  # the NeRF's depth is reliable
+            pa.field("verified", pa.bool_(), nullable=False),  # confirmed by neighbouring frames
+            pa.field("triangulated", pa.bool_(), nullable=False),  # moved to the matches' depth
+        ]
+    ),
+)
+
 METHODS = ("crr", "npr")
 ERRORS = Contract(
     "errors",
@@ -173,7 +211,19 @@ TRAIN_LOG = Contract(
 )
 
 CONTRACTS = {
-    c.name: c for c in (FRAMES, QUERIES, RAYS, POSES, QUALITY, REFERENCES, ERRORS, TRAIN_LOG)
+    c.name: c
+    for c in (
+        FRAMES,
+        QUERIES,
+        RAYS,
+        POSES,
+        QUALITY,
+        REFERENCES,
+        ANCHOR_FRAMES,
+        ANCHOR_POINTS,
+        ERRORS,
+        TRAIN_LOG,
+    )  # fmt: skip
 }
 
 

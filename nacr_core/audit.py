@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import geometry as geo
-from .refine import features, nearest_frames, ratio_pairs
+from .anchors import nearest_frames
+from .matching import features, ratio_pairs
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
-from .refine import features, pnp, ratio_pairs
+from .matching import features, pnp, ratio_pairs
 
 
 @dataclass(frozen=True)

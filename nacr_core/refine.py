@@ -1,24 +1,36 @@
 """NPR refinement: render RGB + depth with the scene NeRF at the estimate, match the query to
 the render (SIFT + ratio test), lift the render's keypoints to 3D with the rendered depth, and
 solve PnP with pycolmap's LO-RANSAC + refinement; iterate while the pose renders closer to the
-query. The first round also matches the query to the real mapping frames nearest the estimate
-(anchors), lifted by the NeRF's depth at their poses."""
+query. The first round also matches the query to the mapping frames of the anchor index
+(`anchors`) nearest the estimate and those retrieval finds."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections import defaultdict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from . import geometry as geo
+from .anchors import Anchor, AnchorIndex, anchor_correspondences, lift
+from .matching import extract, match, solve, support
+
+MATCHERS = ("sift", "xfeat")
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     iterations: int = 3
     """Render-match-PnP rounds at most."""
+    matcher: str = "sift"
+    """Keypoints and matching of NPR and its anchor index: `sift` (SIFT, Lowe's ratio test)
+    or `xfeat` (XFeat's pretrained keypoints, mutual nearest neighbours)."""
+    xfeat_top_k: int = 2048
+    """`xfeat`: keypoints kept per image, strongest first."""
+    min_cossim: float = 0.82
+    """`xfeat`: cosine similarity a mutual nearest neighbour must exceed (XFeat's default)."""
     ratio: float = 0.8
     """Lowe ratio-test threshold."""
     sift_contrast: float = 0.02
@@ -45,6 +57,10 @@ class RefineConfig:
     """Mapping frames with the most SIFT matches to the query, matched as anchors too (0:
     off): they hold where the estimate is too far off for its nearest frames to see what the
     query sees (a CRR pose turned around)."""
+    retrieve_below: int = 1_000_000
+    """Retrieval's frames are matched only where the joint PnP of the frames nearest the
+    estimate has fewer inliers than this (the default: always); a query whose CRR pose is
+    right keeps retrieval's cost, a match against every mapping frame, off its bill."""
     joint_anchors: bool = True
     """Solve every render round's PnP jointly with the anchors' 2D-3D matches, so the rounds
     against renders keep the real-to-real matches
@@ -69,6 +85,10 @@ class RefineConfig:
     off; `cpu`: 0.03)
     (docs/EXPERIMENTS.md: Triangulated anchor points)."""
 
+    def __post_init__(self):
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher {self.matcher!r}: known are {', '.join(MATCHERS)}")
+
 
 @dataclass
 class Refinement:
@@ -79,54 +99,30 @@ class Refinement:
     matches: int
     seconds: float
     note: str | None = None
+    steps: dict = field(default_factory=dict)
+    """Seconds spent per step (`STEPS`) and the number of whole-image renders (`renders`)."""
 
 
-_SIFT: dict[float, cv2.SIFT] = {}
+STEPS = ("features", "matching", "pnp", "render")
 
 
-def features(rgb: np.ndarray, contrast: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoints uv (N, 2) (pixel centres at +0.5, OpenCV's at integers) and
-    descriptors (N, 128) of an RGB uint8 image; `contrast`: SIFT's contrast threshold
-    (OpenCV's default 0.04)."""
-    if contrast not in _SIFT:
-        _SIFT[contrast] = cv2.SIFT_create(contrastThreshold=contrast)
-    kp, desc = _SIFT[contrast].detectAndCompute(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
-    uv = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) + 0.5
-    return uv, desc if desc is not None else np.zeros((0, 128), np.float32)
+class _Clock:
+    """Seconds per step, accumulated over a query's refinement."""
 
+    def __init__(self):
+        self.seconds = defaultdict(float)
+        self.renders = 0
 
-def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
-    """Index pairs (i in a, j in b) (M, 2) passing Lowe's ratio test."""
-    if len(desc_a) < 2 or len(desc_b) < 2:
-        return np.zeros((0, 2), int)
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a, desc_b, k=2)
-    good = [
-        (p[0].queryIdx, p[0].trainIdx)
-        for p in pairs
-        if len(p) == 2 and p[0].distance < ratio * p[1].distance
-    ]
-    return np.array(good, int).reshape(-1, 2)
+    @contextmanager
+    def __call__(self, step: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[step] += time.perf_counter() - t0
 
-
-def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):
-    import pycolmap
-
-    cam = pycolmap.Camera(
-        model="PINHOLE",
-        width=int(width),
-        height=int(height),
-        params=[K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]],
-    )
-    opts = pycolmap.AbsolutePoseEstimationOptions()
-    opts.ransac.max_error = max_error_px
-    opts.ransac.random_seed = 0  # pycolmap's default (-1) seeds each call anew: not reproducible
-    res = pycolmap.estimate_and_refine_absolute_pose(uv_N2, X_N3, cam, opts)
-    if res is None:
-        return None
-    cfw = res["cam_from_world"]
-    R_cw, t_cw = np.asarray(cfw.rotation.matrix()), np.asarray(cfw.translation)
-    R, c = geo.invert_rt(R_cw, t_cw)
-    return R, c, int(res["num_inliers"])
+    def steps(self) -> dict:
+        return {**{k: self.seconds.get(k, 0.0) for k in STEPS}, "renders": self.renders}
 
 
 def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
@@ -139,56 +135,13 @@ def photometric_score(query_rgb: np.ndarray, render_rgb01: np.ndarray) -> float:
     return float((q * r).sum() / max(np.sqrt((q * q).sum() * (r * r).sum()), 1e-9))
 
 
-def reprojects_within(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float):
-    """(N,) bool: the 2D-3D matches the pose reprojects within max_error_px (points in front)."""
-    P = geo.projection_matrix(K_33, R_wfc_33, centre_3)
-    err, z = geo.reprojection_errors(P, X_N3, uv_N2)
-    return (z > 0) & (err <= max_error_px)
-
-
-def support(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px: float) -> int:
-    """How many 2D-3D matches the pose reprojects within max_error_px (points in front)."""
-    return int(reprojects_within(uv_N2, X_N3, K_33, R_wfc_33, centre_3, max_error_px).sum())
-
-
-def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
-    """World points of a view's keypoints from its depth map: (kept mask (N,), points (M, 3)).
-    A keypoint is kept where its depth is finite and positive, the opacity reaches
-    min_accumulation and (max_depth_step) it is not on a depth edge."""
-    # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
-    mx, my = (uv_N2[:, 0] - 0.5).astype(np.float32), (uv_N2[:, 1] - 0.5).astype(np.float32)
-    d32 = depth.astype(np.float32)
-    z = cv2.remap(d32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    z = z.ravel().astype(np.float64)
-    a = cv2.remap(
-        acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-    ).ravel()
-    good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
-    if config.max_depth_step > 0:
-        k = np.ones((3, 3), np.uint8)
-        step = cv2.dilate(d32, k) / np.maximum(cv2.erode(d32, k), 1e-9) - 1
-        px = np.clip(uv_N2.astype(int), 0, [d32.shape[1] - 1, d32.shape[0] - 1])
-        good &= step[px[:, 1], px[:, 0]] <= config.max_depth_step
-    X = centre_3 + (geo.cam_directions(uv_N2[good], K_33) @ R_wfc_33.T) * z[good, None]
-    return good, X
-
-
-def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
-    """(H, W) bool: the pixels `lift` reads for keypoints at uv (each one's 3 x 3 block), so
-    a view's depth rendered there alone lifts its keypoints as the whole image would."""
-    mask = np.zeros((height, width), np.uint8)
-    px = np.clip(uv_N2.astype(int), 0, [width - 1, height - 1])
-    mask[px[:, 1], px[:, 0]] = 1
-    return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
-
-
 def correspondences(query_feats, src_rgb, src_depth, src_acc, src_K_33, src_R, src_c, config):
-    """2D-3D matches of the query (its `features`) to a source view with known depth (a
-    render at the estimate): ratio-test SIFT matches whose source keypoint is lifted to 3D.
-    Returns (query uv (M, 2), world points (M, 3), SIFT matches, note)."""
+    """2D-3D matches of the query (its keypoints and descriptors) to a source view with known
+    depth (a render at the estimate): the matches whose source keypoint is lifted to 3D.
+    Returns (query uv (M, 2), world points (M, 3), matches, note)."""
     none = np.zeros((0, 2)), np.zeros((0, 3))
-    s_all, s_desc = features(src_rgb, config.sift_contrast)
-    pairs = ratio_pairs(query_feats[1], s_desc, config.ratio)
+    s_all, s_desc = extract(src_rgb, config)
+    pairs = match(query_feats[1], s_desc, config)
     q_uv, s_uv = query_feats[0][pairs[:, 0]], s_all[pairs[:, 1]]
     n = len(q_uv)
     if n < config.min_inliers:
@@ -197,189 +150,6 @@ def correspondences(query_feats, src_rgb, src_depth, src_acc, src_K_33, src_R, s
     if good.sum() < config.min_inliers:
         return *none, n, f"{int(good.sum())} matches with reliable depth"
     return q_uv[good], X, n, None
-
-
-def solve(q_uv, X, K_33, width, height, config):
-    """PnP on 2D-3D matches: (R, c, inliers, note); R is None when it fails."""
-    if len(q_uv) < config.min_inliers:
-        return None, None, 0, f"{len(q_uv)} matches with reliable depth"
-    res = pnp(q_uv, X, K_33, width, height, config.max_error_px)
-    if res is None or res[2] < config.min_inliers:
-        return None, None, 0, f"PnP found {0 if res is None else res[2]} inliers"
-    return (*res, None)
-
-
-@dataclass
-class Anchor:
-    """A mapping frame near the estimate: its real image's SIFT keypoints and descriptors, and
-    each keypoint's world point from the NeRF's depth at the frame's known pose (NaN where the
-    keypoint is not lifted: unreliable depth, or it failed `anchor_verify_px`)."""
-
-    uv_N2: np.ndarray
-    desc_ND: np.ndarray
-    X_N3: np.ndarray
-
-
-def anchor_correspondences(query_feats, anchor: Anchor, ratio: float):
-    """2D-3D matches of the query (its `features`) to an anchor's lifted keypoints: (query uv
-    (M, 2), world points (M, 3), SIFT matches)."""
-    pairs = ratio_pairs(query_feats[1], anchor.desc_ND, ratio)
-    X = anchor.X_N3[pairs[:, 1]]
-    keep = np.isfinite(X).all(1)
-    return query_feats[0][pairs[keep, 0]], X[keep], len(pairs)
-
-
-def verifying_matches(uv_N2, desc_ND, X_N3, views, ratio: float, max_px: float) -> list:
-    """For each of `views` ((uv, desc, K, R_wfc, centre) of frames at known poses): (keypoint
-    indices, their matched uv there) of the keypoints whose world point reprojects within
-    max_px of the keypoint it matches there; a keypoint without a world point (NaN) never
-    does."""
-    out = []
-    for v_uv, v_desc, K, R, c in views:
-        pairs = ratio_pairs(desc_ND, v_desc, ratio)
-        pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
-        hit = reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px)
-        out.append((pairs[hit, 0], v_uv[pairs[hit, 1]]))
-    return out
-
-
-def confirmed(n: int, matches) -> np.ndarray:
-    """(n,) bool: the keypoints that `verifying_matches` found in at least one view."""
-    ok = np.zeros(n, bool)
-    for idx, _ in matches:
-        ok[idx] = True
-    return ok
-
-
-def depth_along_rays(origin_3, rays_N3, t0_N, matches, views, max_rel: float):
-    """(N,) distances t along rays origin + t * ray (unit rays) that best explain each ray's
-    `matches` in `views` at their known poses (as `verifying_matches` gives them): one
-    Gauss-Newton step of the reprojection error from t0 (the projection equations, each
-    view's weighted by its depth at t0), exact for exact matches. NaN where no view sees the
-    ray or where one pixel there moves t by more than max_rel of it (too little parallax)."""
-    num, den = np.zeros(len(rays_N3)), np.zeros(len(rays_N3))
-    for (idx, uv), (_, _, K, R, c) in zip(matches, views):
-        P = geo.projection_matrix(K, R, c)
-        a = rays_N3[idx] @ P[:, :3].T  # the projection is (b + t a) up to scale
-        b = P[:, :3] @ origin_3 + P[:, 3]
-        alpha, beta = a[:, :2] - uv * a[:, 2:], b[:2] - uv * b[2]
-        w = 1.0 / (b[2] + t0_N[idx] * a[:, 2]) ** 2  # residuals (pixels x depth) to pixels
-        np.add.at(num, idx, -w * (alpha * beta).sum(1))
-        np.add.at(den, idx, w * (alpha**2).sum(1))
-    ok = den > 0
-    t, per_px = np.full(len(rays_N3), np.nan), np.full(len(rays_N3), np.inf)
-    t[ok], per_px[ok] = num[ok] / den[ok], 1.0 / np.sqrt(den[ok])  # per_px: t moved by 1 px
-    t[~((t > 0) & (per_px <= max_rel * t))] = np.nan
-    return t
-
-
-def nearest_frames(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
-    """Indices of the k mapping poses nearest the estimate: centre distance over the scene
-    scale plus the angle between viewing directions in radians."""
-    dist = np.linalg.norm(centres_N3 - centre_3, axis=1) / max(scale, 1e-9)
-    cosang = np.clip(R_N33[:, :, 2] @ R_wfc_33[:, 2], -1, 1)
-    return np.argsort(dist + np.arccos(cosang))[:k]
-
-
-class AnchorBank:
-    """The mapping frames as anchors: each frame's real image with the NeRF's depth at its
-    known pose, rendered once when first needed and self-checked: the anchor must recover the
-    known pose of its nearest other mapping frame (rotation and relative translation within
-    the config's bounds). A NeRF whose depth is wrong there recovers the wrong pose, and the
-    anchor is not used. `view(j)`: mapping frame j's RGB image and intrinsics."""
-
-    def __init__(self, nerf, view, R_N33, centres_N3, config: RefineConfig, log=None):
-        self.nerf, self.view, self.config, self.log = nerf, view, config, log
-        self.R, self.c = R_N33, centres_N3
-        self.scale = geo.scene_scale(centres_N3)
-        self._cache: dict[int, Anchor | None] = {}
-        self._frames: dict[int, tuple] = {}  # j -> (uv, desc, K, width, height)
-        self.checks: dict[int, tuple[float, float]] = {}
-
-    def trusted(self) -> list[Anchor]:
-        return [a for a in self._cache.values() if a is not None]
-
-    def near(self, R_wfc_33, centre_3, retrieved=()) -> list[Anchor]:
-        """The trusted anchors among the mapping frames nearest the estimate and the frames
-        `retrieved` (indices from `retrieve`)."""
-        idx = nearest_frames(R_wfc_33, centre_3, self.R, self.c, self.scale, self.config.anchors)
-        idx = list(dict.fromkeys(int(j) for j in [*idx, *retrieved]))  # once each, nearest first
-        return [a for a in (self.get(j) for j in idx) if a is not None]
-
-    def retrieve(self, query_feats) -> list[int]:
-        """The `config.retrieval` mapping frames with the most ratio-test SIFT matches to the
-        query's `features` (at `config.sift_contrast`)."""
-        if self.config.retrieval <= 0:
-            return []
-        desc = query_feats[1]
-        votes = np.array(
-            [
-                len(ratio_pairs(desc, self.features(j)[1], self.config.ratio))
-                for j in range(len(self.R))
-            ]
-        )
-        return [int(j) for j in np.argsort(-votes, kind="stable")[: self.config.retrieval]]
-
-    def _frame(self, j: int) -> tuple:
-        """Mapping frame j's SIFT keypoints, descriptors, intrinsics, width and height, from
-        one read of its image."""
-        if j not in self._frames:
-            img, K = self.view(j)
-            uv, desc = features(img, self.config.sift_contrast)
-            self._frames[j] = uv, desc, K, img.shape[1], img.shape[0]
-        return self._frames[j]
-
-    def features(self, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mapping frame j's SIFT keypoints and descriptors."""
-        return self._frame(j)[:2]
-
-    def camera(self, j: int) -> tuple[np.ndarray, int, int]:
-        """Mapping frame j's intrinsics, width and height."""
-        return self._frame(j)[2:]
-
-    def get(self, j: int) -> Anchor | None:
-        if j not in self._cache:
-            uv, desc = self.features(j)
-            K, w, h = self.camera(j)
-            _, depth, acc = self.nerf.render_image(
-                K, self.R[j], self.c[j], w, h, mask=keypoint_mask(uv, w, h)
-            )
-            good, X_good = lift(uv, depth, acc, K, self.R[j], self.c[j], self.config)
-            X = np.full((len(uv), 3), np.nan)
-            X[good] = X_good
-            n_verify = max(1, self.config.anchor_verify_frames)
-            near = nearest_frames(self.R[j], self.c[j], self.R, self.c, self.scale, 1 + n_verify)
-            near = near[1:]  # the nearest is the frame itself
-            k = int(near[0])
-            q_uv, q_X, _ = anchor_correspondences(
-                self.features(k), Anchor(uv, desc, X), self.config.ratio
-            )
-            R, c, _, _ = solve(q_uv, q_X, *self.camera(k), self.config)
-            rot = np.inf if R is None else geo.rotation_error_deg(R, self.R[k])
-            tr = np.inf if R is None else geo.translation_error(c, self.c[k]) / self.scale
-            ok = rot <= self.config.anchor_max_rot_deg and tr <= self.config.anchor_max_trans_rel
-            if ok and self.config.anchor_verify_px > 0:
-                views = [
-                    (*self.features(int(i)), self.camera(int(i))[0], self.R[i], self.c[i])
-                    for i in near
-                ]
-                hits = verifying_matches(uv, desc, X, views, self.config.ratio,
-                                         self.config.anchor_verify_px)  # fmt: skip
-                ver = confirmed(len(uv), hits)
-                if self.config.anchor_triangulate > 0:
-                    rays = geo.cam_directions(uv, K) @ self.R[j].T
-                    t0 = np.linalg.norm(X - self.c[j], axis=1)
-                    t = depth_along_rays(self.c[j], rays, t0, hits, views,
-                                         self.config.anchor_triangulate)  # fmt: skip
-                    move = ver & np.isfinite(t)
-                    X[move] = self.c[j] + rays[move] * t[move, None]
-                X[~ver] = np.nan
-            self._cache[j] = Anchor(uv, desc, X) if ok else None
-            self.checks[j] = (rot, tr)
-            if self.log:
-                self.log(f"anchor {j}: self-check {rot:.2f} deg, {tr:.4f} of scale -> "
-                         + ("trusted" if ok else "not used"))  # fmt: skip
-        return self._cache[j]
 
 
 def refine(
@@ -392,6 +162,8 @@ def refine(
     appearance=None,
     anchors: list[Anchor] = (),
     query_feats=None,
+    clock: _Clock | None = None,
+    more_anchors=None,
 ) -> Refinement:
     """Render-match-PnP rounds from the estimate. A round's pose replaces the current one
     only when it renders closer to the query (NCC); otherwise refinement stops.
@@ -404,54 +176,86 @@ def refine(
     them than the estimate does (`support`): a geometric test, since a weak NeRF's render can
     correlate better with the query at a wrong pose than at the true one (temple_ring at
     `cpu`: NCC 0.20 at a CRR pose 3 deg off, -0.004 at the true pose). `query_feats`: the
-    query's `features` at `config.sift_contrast`, where the caller has them already."""
-    t0 = time.time()
+    query's keypoints and descriptors (`matching.extract`), where the caller has them.
+    `more_anchors()`: further anchors (retrieval's), matched too where the joint pose of
+    `anchors` has fewer than `config.retrieve_below` inliers."""
+    t0, clock = time.time(), clock or _Clock()
     h, w = query_rgb.shape[:2]
     R, c, inliers = R_wfc_33, centre_3, 0
     refined, n_matches, note = False, 0, None
     fixed = np.zeros((0, 2)), np.zeros((0, 3))
     if query_feats is None:
-        query_feats = features(query_rgb, config.sift_contrast)
+        with clock("features"):
+            query_feats = extract(query_rgb, config)
     solved = []  # (query uv, world points) of each anchor whose own PnP solves
-    for a in anchors:
-        q_uv, X, n = anchor_correspondences(query_feats, a, config.ratio)
-        n_matches = max(n_matches, n)
-        if solve(q_uv, X, K_33, w, h, config)[0] is not None:
-            solved.append((q_uv, X))
-    if solved:
-        # one PnP on all of them: each anchor sees a few walls, and one anchor's pose is as
-        # ill-conditioned as its matches are clustered (docs/EXPERIMENTS.md: Joint anchors)
+
+    def match_anchors(group):
+        nonlocal n_matches
+        for a in group:
+            with clock("matching"):
+                q_uv, X, n = anchor_correspondences(query_feats, a, config)
+            n_matches = max(n_matches, n)
+            with clock("pnp"):
+                if solve(q_uv, X, K_33, w, h, config)[0] is not None:
+                    solved.append((q_uv, X))
+
+    def joint():
+        """One PnP on every solved anchor's matches: each anchor sees a few walls, and one
+        anchor's pose is as ill-conditioned as its matches are clustered
+        (docs/EXPERIMENTS.md: Joint anchors)."""
+        if not solved:
+            return None, None, 0, None
         q_uv, X = (np.concatenate(m) for m in zip(*solved))
-        Ra, ca, inl, _ = solve(q_uv, X, K_33, w, h, config)
-        if Ra is not None and inl > support(q_uv, X, K_33, R, c, config.max_error_px):
-            R, c, inliers, refined = Ra, ca, inl, True
-            if config.joint_anchors:  # the anchors' matches, kept for the render rounds
-                fixed = q_uv, X
+        with clock("pnp"):
+            return (*solve(q_uv, X, K_33, w, h, config)[:3], (q_uv, X))
+
+    match_anchors(anchors)
+    Ra, ca, inl, matches = joint()
+    if more_anchors is not None and inl < config.retrieve_below:
+        with clock("matching"):
+            extra = [a for a in more_anchors() if all(a is not b for b in anchors)]
+        if extra:
+            match_anchors(extra)
+            Ra, ca, inl, matches = joint()
+    if not solved:
+        note = f"no PnP solved on any of {len(anchors)} anchors" if anchors else "no anchors"
+    elif Ra is not None and inl > support(*matches, K_33, R, c, config.max_error_px):
+        R, c, inliers, refined = Ra, ca, inl, True
+        if config.joint_anchors:  # the anchors' matches, kept for the render rounds
+            fixed = matches
+    else:
+        note = "the anchors' joint pose explains no more of their matches than the estimate"
+
+    def render(R_, c_):
+        with clock("render"):
+            clock.renders += 1
+            out = nerf.render_image(K_33, R_, c_, w, h, appearance)
+            return out, photometric_score(query_rgb, out[0])
+
     # rendered only at the pose the rounds start from (the estimate's render is not needed
-    # where an anchor's pose replaces it)
-    rgb, depth, acc = nerf.render_image(K_33, R, c, w, h, appearance)
-    score = photometric_score(query_rgb, rgb)
+    # where an anchor's pose replaces it), and only where there are rounds
+    (rgb, depth, acc), score = render(R, c) if config.iterations > 0 else ((None,) * 3, None)
     for _ in range(config.iterations):
-        render = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
-        q_uv, X, n, why = correspondences(query_feats, render, depth, acc, K_33, R, c, config)
+        img = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        with clock("matching"):
+            q_uv, X, n, why = correspondences(query_feats, img, depth, acc, K_33, R, c, config)
         n_matches = max(n_matches, n)
         if why:
             note = why
             break
-        Rn, cn, inl, note = solve(
-            np.concatenate([q_uv, fixed[0]]), np.concatenate([X, fixed[1]]), K_33, w, h, config
-        )
+        with clock("pnp"):
+            q_all, X_all = np.concatenate([q_uv, fixed[0]]), np.concatenate([X, fixed[1]])
+            Rn, cn, inl, note = solve(q_all, X_all, K_33, w, h, config)
         if Rn is None:
             break
-        out = nerf.render_image(K_33, Rn, cn, w, h, appearance)
-        s = photometric_score(query_rgb, out[0])
+        out, s = render(Rn, cn)
         if s <= score:
             note = "PnP pose renders worse than the pose it would replace"
             break
         R, c, inliers, score, refined = Rn, cn, inl, s, True
         rgb, depth, acc = out
     note = None if refined else note
-    return Refinement(R, c, refined, inliers, n_matches, time.time() - t0, note)
+    return Refinement(R, c, refined, inliers, n_matches, time.time() - t0, note, clock.steps())
 
 
 def lost(ref: Refinement | None, start: int | None) -> bool:
@@ -461,20 +265,38 @@ def lost(ref: Refinement | None, start: int | None) -> bool:
 
 
 def refine_query(
-    nerf, bank: AnchorBank, query_rgb, K_33, R_wfc_33, centre_3, config, appearance=None
+    nerf, index: AnchorIndex, query_rgb, K_33, R_wfc_33, centre_3, config, appearance=None
 ):
-    """`refine` of one query with the bank's anchors for it. Without an estimate (R None: CRR
-    failed) it starts from the mapping frame that retrieval puts first. Returns (Refinement,
-    that frame's index or None); (None, None) when there is no estimate and nothing to
-    retrieve. From a retrieved start only a refined pose is a pose: the caller must not report
-    the start frame's own pose as the query's."""
-    feats = features(query_rgb, config.sift_contrast)
-    start, found = None, bank.retrieve(feats)
+    """`refine` of one query with the index's anchors for it: the `config.anchors` frames
+    nearest the estimate and, where their joint pose is weak (`retrieve_below`), the
+    `config.retrieval` frames retrieval puts first. Without an estimate (R None: CRR failed)
+    it retrieves first and starts from the first retrieved frame. Returns
+    (Refinement, that frame's index or None); (None, None) when there is no estimate and
+    nothing to retrieve. From a retrieved start only a refined pose is a pose: the caller
+    must not report the start frame's own pose as the query's. An index built with another
+    matcher than `config.matcher` is refused (ValueError)."""
+    if index.matcher != config.matcher:
+        raise ValueError(f"the anchor index was built with the {index.matcher!r} matcher; "
+                         f"NPR is set to {config.matcher!r}: rebuild the index")  # fmt: skip
+    t0, clock = time.time(), _Clock()
+    with clock("features"):
+        feats = extract(query_rgb, config)
+    start, more = None, None
     if R_wfc_33 is None:
+        with clock("matching"):
+            found = index.retrieve(feats, config)
         if not found:
             return None, None
         start = found[0]
-        R_wfc_33, centre_3 = bank.R[start], bank.c[start]
-    anchors = bank.near(R_wfc_33, centre_3, found)
-    ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors, feats)
+        R_wfc_33, centre_3 = index.R_N33[start], index.centres_N3[start]
+        anchors = index.near(R_wfc_33, centre_3, config.anchors, found)
+    else:
+        anchors = index.near(R_wfc_33, centre_3, config.anchors)
+
+        def more():
+            return index.near(R_wfc_33, centre_3, 0, index.retrieve(feats, config))
+
+    ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors, feats,
+                 clock, more)  # fmt: skip
+    ref.seconds = time.time() - t0  # the query's features and retrieval included
     return ref, start

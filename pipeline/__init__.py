@@ -1,6 +1,6 @@
 """Entry points for `luigi --module pipeline <Task> --scene <name>`.
 
-- MapScene: a scene's map (ingest, NeRF, views, references, Stage 1, Stage 2).
+- MapScene: a scene's map (ingest, NeRF, anchor index, views, references, Stage 1, Stage 2).
 - LocalizeScene: MapScene + localization of the scene's queries (CRR, then NPR refinement).
 - EvaluateScene: LocalizeScene + errors, metrics.json and report.html.
 - RemapScenes: MapScene (+ EvaluateScene where a scene has queries) for every scene under the
@@ -14,6 +14,7 @@ from pathlib import Path
 
 import luigi
 
+from tasks.anchors import BuildAnchorIndex
 from tasks.base import settings
 from tasks.ingest import IngestQueries, IngestScene
 from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses, _Queries
@@ -24,6 +25,7 @@ from tasks.regressor import SelectReferenceViews, TrainStage1, TrainStage2, _Reg
 STAGES = [
     "IngestScene",
     "FitNerf",
+    "BuildAnchorIndex",
     "RenderViews",
     "FilterViews",
     "SelectReferenceViews",
@@ -33,12 +35,15 @@ STAGES = [
     "RefinePoses",
     "EvaluateScene",
 ]
+MAP_STAGES = STAGES[: STAGES.index("TrainStage2") + 1]  # what MapScene builds
 
 __all__ = [
     "STAGES",
+    "MAP_STAGES",
     "IngestScene",
     "IngestQueries",
     "FitNerf",
+    "BuildAnchorIndex",
     "RenderViews",
     "FilterViews",
     "SelectReferenceViews",
@@ -70,9 +75,12 @@ class _SceneWrapper(_RegressorStage, luigi.WrapperTask):
 
 
 class MapScene(_SceneWrapper):
-    """The map of a scene: everything up to Stage-2 training."""
+    """The map of a scene: everything up to Stage-2 training, and NPR's anchor index."""
 
     TARGET = TrainStage2
+
+    def requires(self):
+        return [self.clone(TrainStage2), BuildAnchorIndex(scene=self.scene, preset=self.preset)]
 
 
 class LocalizeScene(_Queries, _SceneWrapper):

@@ -14,7 +14,7 @@ from data_contracts import read_manifest
 from nacr_core import datasets, localize, metrics, nerf, presets, refine, regressor
 from nacr_core import geometry as geo
 
-from .base import log
+from .anchors import BuildAnchorIndex, read_index
 from .common import frames, seed_of
 from .ingest import IngestQueries, IngestScene
 from .nerf import FitNerf
@@ -30,8 +30,9 @@ def _pose_columns(rows: list[dict]) -> dict:
             cols[k].append(None if v is None else float(v))
         for k, v in zip(dc.CENTRE, c if c is not None else [None] * 3):
             cols[k].append(None if v is None else float(v))
-        for k in ("frame_id", "status", "inliers", "matches", "mean_confidence", "seconds", "note"):
-            cols[k].append(r.get(k))
+        for k in cols:
+            if k not in (*dc.QUAT, *dc.CENTRE):
+                cols[k].append(r.get(k))
     return cols
 
 
@@ -107,7 +108,7 @@ class _Queries:
 class LocalizeQueries(_Queries, _RegressorStage):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2
     STAGE = "stage2"
     resources = {}
 
@@ -173,14 +174,7 @@ class LocalizeQueries(_Queries, _RegressorStage):
 class RefinePoses(_Queries, _RegressorStage):
     """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
 
-    # 2: NCC validation of refined poses; 3: median depth, anchor frames; 4: depth-edge
-    # keypoints are not lifted, seconds include the anchors' preparation; 5: joint anchors;
-    # 6: retrieved anchors, SIFT contrast threshold 0.02; 7: a failed CRR pose starts from
-    # the retrieved mapping frame
-    # 8: anchor poses accepted on geometric support; 9: anchor depth at keypoints
-    # 10: PnP's RANSAC seeded (reproducible)
-    # 11: anchor keypoints verified by neighbouring mapping frames
-    CODE_VERSION = 12
+    CODE_VERSION = 13
     STAGE = "stage2"
     resources = {}
 
@@ -188,6 +182,7 @@ class RefinePoses(_Queries, _RegressorStage):
         return {
             "IngestScene": IngestScene(scene=self.scene, preset=self.preset),
             "FitNerf": FitNerf(scene=self.scene, preset=self.preset),
+            "BuildAnchorIndex": BuildAnchorIndex(scene=self.scene, preset=self.preset),
             "LocalizeQueries": self.clone(LocalizeQueries),
             **self.query_requires(),
         }
@@ -200,35 +195,33 @@ class RefinePoses(_Queries, _RegressorStage):
         qs, queries = self.query_frames(fs)
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
-        cfg, train = self.config(), fs.select("train")
-        bank = refine.AnchorBank(
-            model,
-            lambda j: fs.nerf_view(train[j]),
-            fs.R_N33[train],
-            fs.centres_N3[train],
-            cfg,
-            log.debug,
-        )
+        index_dir = self.upstream_dir("BuildAnchorIndex")
+        (index, map_ids), cfg = read_index(index_dir), self.config()
         rows = []
         for i in queries:
             fid, (query, K) = qs.frame_ids[i], qs.nerf_view(i)
             _, R, c, row = crr[fid]
-            t0 = time.time()  # the anchors' first renders and self-checks count too
             base = dict(frame_id=fid, mean_confidence=row["mean_confidence"])
-            ref, start = refine.refine_query(model, bank, query, K, R, c, cfg)
+            t0 = time.time()
+            ref, start = refine.refine_query(model, index, query, K, R, c, cfg)
             no_pose = refine.lost(ref, start)
-            start = None if start is None else fs.frame_ids[train[start]]
+            start = None if start is None else map_ids[start]
             seconds = time.time() - t0 + row["seconds"]
+            steps = {} if ref is None else {
+                "renders": ref.steps["renders"],
+                **{f"seconds_{s}": ref.steps[s] for s in dc.NPR_STEPS},
+            }  # fmt: skip
             if no_pose:
                 note = f"no CRR pose to refine ({row['note']})"
                 if ref is not None:
                     note += f"; NPR from mapping frame {start}: {ref.note}"
                 failed = dict(status="failed", inliers=0, matches=None, seconds=seconds)
-                rows.append(dict(**base, **failed, note=note))
+                rows.append(dict(**base, **failed, **steps, note=note))
                 continue
             rows.append(
                 dict(
                     **base,
+                    **steps,
                     R=ref.R_world_from_cam_33,
                     c=ref.centre_3,
                     status="refined" if ref.refined else "kept_unrefined",
@@ -241,13 +234,18 @@ class RefinePoses(_Queries, _RegressorStage):
                 )
             )
         dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
-        checks = np.array(list(bank.checks.values())).reshape(-1, 2)
+        refined = [r for r in rows if "renders" in r]
         return {
             "refined": sum(r["status"] == "refined" for r in rows),
             "queries": len(rows),
-            "anchors_checked": len(checks),
-            "anchors_trusted": len(bank.trusted()),
-            "anchor_check_median_deg": float(np.median(checks[:, 0])) if len(checks) else None,
+            "npr_seconds_per_query": float(
+                np.mean([r["seconds"] - crr[r["frame_id"]][3]["seconds"] for r in rows])
+            )
+            if rows
+            else None,  # fmt: skip
+            "renders_per_query": float(np.mean([r["renders"] for r in refined]))
+            if refined
+            else None,
         }
 
 

@@ -100,6 +100,8 @@ def test_failed_pose_rows_may_be_null_but_not_nan_in_required(tmp_path):
         "mean_confidence": [None],
         "seconds": [0.1],
         "note": ["too few rays"],
+        **{f"seconds_{s}": [None] for s in dc.NPR_STEPS},
+        "renders": [None],
     }
     dc.write_table(cols, dc.POSES, tmp_path / "poses.parquet")
     cols["seconds"] = [np.nan]

@@ -58,7 +58,7 @@ def test_remap_runs_nothing_when_unchanged_and_only_the_changed_scene(roots):
     demo.generate(data / "b", TINY_DEMO)
     assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
     first = manifests(art)
-    assert len(first) == 2 * 10
+    assert len(first) == 2 * len(pipeline.STAGES)
     luigi.task_register.Register.clear_instance_cache()
     assert luigi.build([pipeline.RemapScenes()], local_scheduler=True, log_level="WARNING")
     assert manifests(art) == first  # no task ran
@@ -73,7 +73,7 @@ def test_remap_runs_nothing_when_unchanged_and_only_the_changed_scene(roots):
     after = manifests(art)
     assert {p: t for p, t in after.items() if p in first} == first  # old versions untouched
     new = [p for p in after if p not in first]
-    assert len(new) == 10 and all(p.parts[-4] == "b" for p in new)
+    assert len(new) == len(pipeline.STAGES) and all(p.parts[-4] == "b" for p in new)
     assert len(versions(art / "b", "IngestScene")) == 2  # the old version stays readable
 
 
@@ -133,7 +133,7 @@ def test_sigkill_mid_stage_then_resume(roots):
     assert r.returncode == 0, r.stdout + r.stderr
     after = manifests(art)
     assert {q: t for q, t in after.items() if q in before} == before  # not redone
-    assert len(after) == 10
+    assert len(after) == len(pipeline.STAGES)
     # the resumed chain has the versions an uninterrupted run computes
     luigi.task_register.Register.clear_instance_cache()
     assert latest(art / "demo", "EvaluateScene") == pipeline.EvaluateScene(scene="demo").version()

@@ -52,6 +52,14 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
         assert only["median_rot_deg"] == pytest.approx(np.median([r["rot_deg"] for r in npr]))
     else:
         assert "refined_only" not in m["npr"]
+    # NPR's rows say how long each step took and how many renders it made; CRR's do not
+    npr_rows = dc.read_table(art / "demo/RefinePoses/latest/poses.parquet", dc.POSES).to_pylist()
+    crr_rows = dc.read_table(art / "demo/LocalizeQueries/latest/poses.parquet", dc.POSES)
+    for r in npr_rows:
+        steps = [r[f"seconds_{s}"] for s in dc.NPR_STEPS]
+        assert min(steps) >= 0 and sum(steps) <= r["seconds"] and r["renders"] >= 0
+        assert (r["renders"] == 0) == (r["seconds_render"] == 0)
+    assert crr_rows.column("renders").null_count == crr_rows.num_rows
     rays = dc.read_table(art / "demo/LocalizeQueries/latest/rays.parquet", dc.RAYS)
     assert rays.num_rows == 4 * (64 // 8) * (48 // 8)
     q = dc.read_table(art / "demo/FilterViews/latest/quality.parquet", dc.QUALITY)

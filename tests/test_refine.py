@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from nacr_core import demo, localize, refine
+from nacr_core import anchors, demo, localize, matching, refine
 from nacr_core import geometry as geo
 
 
@@ -93,8 +93,8 @@ class FlatColour(demo.AnalyticRenderer):
 
 
 def anchor_scene(renderer_cls, **config):
-    """The demo room's mapping frames (real images: the exact renders) and an AnchorBank
-    whose depth comes from `renderer_cls` (RefineConfig fields: `config`)."""
+    """The demo room's mapping frames (real images: the exact renders) and their anchor index
+    with depth from `renderer_cls` (RefineConfig fields: `config`)."""
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
     rng = np.random.default_rng(3)
@@ -105,7 +105,7 @@ def anchor_scene(renderer_cls, **config):
         (exact.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
         for R, c in mapping
     ]
-    bank = refine.AnchorBank(
+    bank = anchors.build_index(
         renderer,
         lambda j: (imgs[j], K),
         np.array([R for R, _ in mapping]),
@@ -139,7 +139,7 @@ def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
     assert geo.rotation_error_deg(alone.R_world_from_cam_33, R) > 1.0  # the render alone fails
     renderer.centres.clear()
     config = refine.RefineConfig(joint_anchors=joint)
-    out = refine.refine(renderer, query, K, R0, c0, config, anchors=bank.near(R0, c0))
+    out = refine.refine(renderer, query, K, R0, c0, config, anchors=bank.near(R0, c0, 2))
     assert out.refined, out.note
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
     assert geo.translation_error(out.centre_3, c) < 0.002
@@ -148,8 +148,10 @@ def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
     assert renderer.centres
     assert min(np.linalg.norm(x - c0) for x in renderer.centres) > 0.25
     assert np.linalg.norm(renderer.centres[0] - c) < 0.01
-    # exact depth: every anchor passes its self-check (errors are SIFT's at 192 px)
-    assert len(bank.trusted()) == len(bank.checks) > 0
+    # exact depth: most frames pass their self-check (the failures are SIFT's at 192 px on
+    # frames that see little of their neighbour's view), the nearest ones here among them
+    near = anchors.nearest_frames(R0, c0, bank.R_N33, bank.centres_N3, bank.scale, 2)
+    assert bank.trusted.mean() > 0.5 and bank.trusted[near].all()
 
 
 def test_retrieved_anchors_recover_a_pose_turned_around():
@@ -159,13 +161,14 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
     # a CRR pose on the far side of the room, looking back: its nearest frames see other walls
     R0 = geo.rotation_from_axis_angle(np.deg2rad(180) * np.array([0.0, 0.0, 1.0])) @ R
     c0 = np.array([-c[0], -c[1], c[2]])
-    near = set(refine.nearest_frames(R0, c0, bank.R, bank.c, bank.scale, 2).tolist())
-    true = set(refine.nearest_frames(R, c, bank.R, bank.c, bank.scale, 4).tolist())
+    near = set(anchors.nearest_frames(R0, c0, bank.R_N33, bank.centres_N3, bank.scale, 2).tolist())
+    true = set(anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 4).tolist())
     assert not near & true
-    feats = refine.features(query, bank.config.sift_contrast)
-    assert set(bank.retrieve(feats)) <= true  # retrieval finds them from the image alone
+    feats = matching.features(query, refine.RefineConfig().sift_contrast)
+    # retrieval finds them from the image alone
+    assert set(bank.retrieve(feats, refine.RefineConfig())) <= true
     cfg0 = refine.RefineConfig(retrieval=0)
-    without = refine.refine(renderer, query, K, R0, c0, cfg0, anchors=bank.near(R0, c0))
+    without = refine.refine(renderer, query, K, R0, c0, cfg0, anchors=bank.near(R0, c0, 2))
     assert geo.rotation_error_deg(without.R_world_from_cam_33, R) > 90
     out = refine.refine(
         renderer,
@@ -174,7 +177,7 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
         R0,
         c0,
         refine.RefineConfig(),
-        anchors=bank.near(R0, c0, bank.retrieve(feats)),
+        anchors=bank.near(R0, c0, 2, bank.retrieve(feats, refine.RefineConfig())),
     )
     assert out.refined, out.note
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.1
@@ -186,13 +189,12 @@ def test_a_query_without_an_estimate_is_refined_from_retrieval():
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[9]
     query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
     ref, start = refine.refine_query(renderer, bank, query, K, None, None, refine.RefineConfig())
-    assert start in refine.nearest_frames(R, c, bank.R, bank.c, bank.scale, 4)
+    assert start in anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 4)
     assert ref.refined, ref.note
     assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.1
     assert geo.translation_error(ref.centre_3, c) < 0.002
     # with retrieval off there is nothing to start from
     off = refine.RefineConfig(retrieval=0)
-    bank.config = off
     assert refine.refine_query(renderer, bank, query, K, None, None, off) == (None, None)
 
 
@@ -207,7 +209,7 @@ def test_anchor_pose_is_taken_on_geometry_when_renders_do_not_resemble_the_query
     c0 = c + np.array([0.03, -0.04, 0.0])
     for pose in ((R0, c0), (R, c)):  # NCC cannot prefer the true pose: 0 at every pose
         assert refine.photometric_score(query, flat.render_image(K, *pose, 192, 144)[0]) == 0
-    out = refine.refine(flat, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0))
+    out = refine.refine(flat, query, K, R0, c0, refine.RefineConfig(), anchors=bank.near(R0, c0, 2))
     assert out.refined
     # the anchors' PnP alone (no render round can match a flat render), SIFT at 192 px
     assert geo.rotation_error_deg(out.R_world_from_cam_33, R) < 0.6
@@ -221,28 +223,28 @@ def test_the_anchors_matches_are_solved_in_one_pnp(seed):
     matches is not. The refined pose is closer to the truth than any single anchor's."""
     rng = np.random.default_rng(seed)
     K = geo.intrinsics_matrix(200.0, 200.0, 96.0, 72.0)
-    anchors, uv_q, desc_q = [], [], []
+    frames, uv_q, desc_q = [], [], []
     for u, v in ((40, 30), (150, 35), (45, 115), (155, 110)):  # the four clusters' pixels
         z = rng.uniform(2.0, 3.0)
         centre = np.array([(u - 96) / 200 * z, (v - 72) / 200 * z, z])
         X = centre + rng.uniform(-0.08, 0.08, (20, 3))  # 16 cm across: 11-16 px in the query
         desc = rng.normal(size=(20, 128)).astype(np.float32)
         uv = X[:, :2] / X[:, 2:] * 200 + [96, 72]  # the true camera: identity at the origin
-        anchors.append(refine.Anchor(uv, desc, X))
+        frames.append(anchors.Anchor(uv, desc, X))
         uv_q.append(uv + rng.normal(0, 0.5, uv.shape))
         desc_q.append(desc)
     feats = np.concatenate(uv_q), np.concatenate(desc_q)
     cfg = refine.RefineConfig(iterations=0, max_error_px=1.0)
     single = []
-    for a in anchors:
-        q_uv, X, _ = refine.anchor_correspondences(feats, a, cfg.ratio)
-        R, _, _, _ = refine.solve(q_uv, X, K, 192, 144, cfg)
+    for a in frames:
+        q_uv, X, _ = anchors.anchor_correspondences(feats, a, cfg)
+        R, _, _, _ = matching.solve(q_uv, X, K, 192, 144, cfg)
         single.append(np.inf if R is None else geo.rotation_error_deg(R, np.eye(3)))
     R0 = geo.rotation_from_axis_angle(np.deg2rad(3) * np.array([0.6, 0.8, 0.0]))
     query = np.zeros((144, 192, 3), np.uint8)  # only the anchors' matches count here
     out = refine.refine(FlatColour(0), query, K, R0, np.array([0.03, -0.04, 0.0]), cfg,
-                        anchors=anchors, query_feats=feats)  # fmt: skip
-    assert out.refined and out.inliers > max(len(a.X_N3) for a in anchors)
+                        anchors=frames, query_feats=feats)  # fmt: skip
+    assert out.refined and out.inliers > max(len(a.X_N3) for a in frames)
     err = geo.rotation_error_deg(out.R_world_from_cam_33, np.eye(3))
     assert err < 0.6 and err < min(single)
     assert np.linalg.norm(out.centre_3) < 0.03
@@ -257,17 +259,20 @@ def test_support_counts_the_matches_a_pose_reprojects():
     X = c + (geo.cam_directions(uv, K) @ R.T) * rng.uniform(1, 3, (10, 1))
     uv_obs = uv.copy()
     uv_obs[:3] += [5.0, 0.0]  # three matches 5 px off
-    assert refine.support(uv_obs, X, K, R, c, 4.0) == 7
-    assert refine.support(uv_obs, X, K, R, c, 6.0) == 10
+    assert matching.support(uv_obs, X, K, R, c, 4.0) == 7
+    assert matching.support(uv_obs, X, K, R, c, 6.0) == 10
     behind = 2 * c - X  # the same points mirrored behind the camera centre
-    assert refine.support(uv_obs, behind, K, R, c, 1e9) == 0
+    assert matching.support(uv_obs, behind, K, R, c, 1e9) == 0
 
 
 def test_anchor_self_check_rejects_wrong_depth():
     _, _, _, bank, mapping = anchor_scene(WrongDepth)
     R, c = mapping[3]
-    assert bank.near(R, c) == []  # depth 15% off: no anchor recovers its neighbour's pose
-    assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks.values())
+    assert bank.near(R, c, 2) == []  # depth 15% off: no anchor recovers its neighbour's pose
+    near = anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 2)
+    assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks[near])
+    # the same frames with the exact depth pass
+    assert anchor_scene(demo.AnalyticRenderer)[3].trusted[near].all()
 
 
 def test_verifying_matches_keep_points_a_known_view_confirms():
@@ -293,7 +298,8 @@ def test_verifying_matches_keep_points_a_known_view_confirms():
     lifted = X.copy()
     lifted[[3, 4]] *= 1.1  # depth 10% off along the anchor's rays: seen by the first view only
     lifted[17] = np.nan
-    ok = refine.confirmed(21, refine.verifying_matches(uv, desc, lifted, views, 0.8, 0.5))
+    hits = anchors.verifying_matches(uv, desc, lifted, views, refine.RefineConfig(), 0.5)
+    ok = anchors.confirmed(21, hits)
     want = np.ones(21, bool)
     want[[3, 4, 17, 20]] = False  # 20: in no view
     assert ok.tolist() == want.tolist()
@@ -324,11 +330,11 @@ def test_depth_along_rays_recovers_the_true_depth_from_matches_at_known_poses():
         return idx, x[:, :2] / x[:, 2:]
 
     matches = [seen(np.arange(0, 8), *poses[0]), seen(np.arange(5, 12), *poses[1])]
-    t = refine.depth_along_rays(o, rays, t_true * 1.03, matches, views[:2], 0.01)
+    t = anchors.depth_along_rays(o, rays, t_true * 1.03, matches, views[:2], 0.01)
     np.testing.assert_allclose(t, t_true, rtol=1e-9)
     only_rotated = [(np.array([], int), np.zeros((0, 2))), (np.array([], int), np.zeros((0, 2))),
                     seen(np.arange(12), *poses[2])]  # fmt: skip
-    assert np.isnan(refine.depth_along_rays(o, rays, t_true, only_rotated, views, 1.0)).all()
+    assert np.isnan(anchors.depth_along_rays(o, rays, t_true, only_rotated, views, 1.0)).all()
 
 
 class LowerHalfOff(demo.AnalyticRenderer):
@@ -345,12 +351,12 @@ def test_anchor_verification_drops_the_keypoints_with_wrong_depth():
     """An anchor whose NeRF depth is 5% off on half the image still passes its self-check;
     verified by its neighbours at 0.5 px, it keeps only keypoints of the right half, each
     lifted exactly as with the true depth."""
-    exact = anchor_scene(demo.AnalyticRenderer)[3].get(3)
+    exact = anchor_scene(demo.AnalyticRenderer)[3].frames[3]
     bank = anchor_scene(LowerHalfOff)[3]
-    plain = bank.get(3)
+    plain = bank.frames[3]
     lower = plain.uv_N2[:, 1] > 72
     assert plain is not None and np.isfinite(plain.X_N3[lower]).all(1).sum() > 50
-    a = anchor_scene(LowerHalfOff, anchor_verify_px=0.5)[3].get(3)
+    a = anchor_scene(LowerHalfOff, anchor_verify_px=0.5)[3].frames[3]
     kept = np.isfinite(a.X_N3).all(1)
     assert kept.sum() >= 3 and not kept[lower].any()
     np.testing.assert_allclose(a.X_N3[kept], exact.X_N3[kept], atol=1e-9)
@@ -369,10 +375,10 @@ def test_triangulated_anchor_points_leave_the_nerf_depth_error_behind():
     """Verified keypoints of an anchor whose depth is 1.5% long, moved along their rays to
     the depth their matches in the verifying frames give, lie several times closer to the
     true surface; the same keypoints are kept, each still on its ray."""
-    exact = anchor_scene(demo.AnalyticRenderer)[3].get(3)
-    nerf = anchor_scene(DepthLong, anchor_verify_px=0.5)[3].get(3)
+    exact = anchor_scene(demo.AnalyticRenderer)[3].frames[3]
+    nerf = anchor_scene(DepthLong, anchor_verify_px=0.5)[3].frames[3]
     cfg, K, _, bank, mapping = anchor_scene(DepthLong, anchor_verify_px=0.5, anchor_triangulate=0.1)
-    tri = bank.get(3)
+    tri = bank.frames[3]
     kept = np.isfinite(tri.X_N3).all(1)
     assert kept.sum() >= 10 and kept.tolist() == np.isfinite(nerf.X_N3).all(1).tolist()
     err_nerf = np.linalg.norm(nerf.X_N3[kept] - exact.X_N3[kept], axis=1)
@@ -392,12 +398,12 @@ def test_lift_closed_form_and_depth_edges():
     acc = np.ones((30, 40))
     acc[:5] = 0.5
     uv = np.array([[5.5, 10.5], [30.5, 20.5], [19.5, 10.5], [20.5, 12.5], [8.5, 2.5]])
-    good, X = refine.lift(uv, depth, acc, K, R, c, refine.RefineConfig())
+    good, X = anchors.lift(uv, depth, acc, K, R, c, refine.RefineConfig())
     assert good.tolist() == [True, True, False, False, False]
     want = c + (geo.cam_directions(uv[:2], K) @ R.T) * np.array([[1.0], [2.0]])
     np.testing.assert_allclose(X, want, atol=1e-12)
     off = refine.RefineConfig(max_depth_step=0.0)  # edges kept: the pixels beside the edge
-    assert refine.lift(uv, depth, acc, K, R, c, off)[0].tolist() == [True, True, True, True, False]
+    assert anchors.lift(uv, depth, acc, K, R, c, off)[0].tolist() == [True, True, True, True, False]
 
 
 def test_lower_sift_contrast_threshold_finds_more_keypoints_on_a_faint_image():
@@ -406,7 +412,7 @@ def test_lower_sift_contrast_threshold_finds_more_keypoints_on_a_faint_image():
     R, c = demo.trajectory(np.random.default_rng(2), 4, phase=0.0, radius=0.6, height=1.3)[0]
     rgb = demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0]
     faint = ((0.3 + 0.4 * rgb) * 255).round().astype(np.uint8)  # 40% of the contrast
-    default, low = refine.features(faint, 0.04)[0], refine.features(faint, 0.02)[0]
+    default, low = matching.features(faint, 0.04)[0], matching.features(faint, 0.02)[0]
     assert len(low) > 1.5 * len(default) > 10
     # the stronger keypoints are found either way: every default one is among the low ones
     d = np.linalg.norm(default[:, None] - low[None], axis=-1).min(1)
@@ -421,13 +427,13 @@ def test_depth_at_keypoint_blocks_lifts_as_the_whole_depth_map():
     R, c = demo.trajectory(np.random.default_rng(5), 8, phase=0.1, radius=0.6, height=1.3)[2]
     renderer = demo.AnalyticRenderer(cfg.seed)
     rgb, depth, acc = renderer.render_image(K, R, c, 192, 144)
-    uv = refine.features((rgb * 255).round().astype(np.uint8))[0]
-    mask = refine.keypoint_mask(uv, 192, 144)
+    uv = matching.features((rgb * 255).round().astype(np.uint8))[0]
+    mask = anchors.keypoint_mask(uv, 192, 144)
     assert len(uv) > 50 and mask.mean() < 0.5
     _, sparse, sparse_acc = renderer.render_image(K, R, c, 192, 144, mask=mask)
     assert np.isnan(sparse[~mask]).all() and (sparse_acc[~mask] == 0).all()
     config = refine.RefineConfig()
-    good, X = refine.lift(uv, depth, acc, K, R, c, config)
-    good_s, X_s = refine.lift(uv, sparse, sparse_acc, K, R, c, config)
+    good, X = anchors.lift(uv, depth, acc, K, R, c, config)
+    good_s, X_s = anchors.lift(uv, sparse, sparse_acc, K, R, c, config)
     assert good.sum() > 50 and good.tolist() == good_s.tolist()
     np.testing.assert_array_equal(X, X_s)

@@ -1,0 +1,231 @@
+"""The anchor index: every mapping frame's real keypoints lifted to 3D by the NeRF's depth at
+the frame's known pose, checked once per map so that NPR only matches against it.
+
+Per frame: keypoints and descriptors of the real image; the NeRF's depth rendered at those
+keypoints only; a self-check (the frame's lifted keypoints must recover its nearest other
+frame's known pose); optionally verification by the neighbouring frames (a lifted point must
+reproject onto the keypoint it matches there) and triangulation along the keypoint's ray from
+those matches. A NeRF whose depth is wrong at a frame fails the self-check there, and that
+frame is not used as an anchor."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from . import geometry as geo
+from .matching import extract, match, reprojects_within, solve
+
+INDEX_FIELDS = (
+    "matcher",
+    "ratio",
+    "sift_contrast",
+    "xfeat_top_k",
+    "min_cossim",
+    "min_inliers",
+    "max_error_px",
+    "min_accumulation",
+    "max_depth_step",
+    "anchor_max_rot_deg",
+    "anchor_max_trans_rel",
+    "anchor_verify_px",
+    "anchor_verify_frames",
+    "anchor_triangulate",
+)
+"""The RefineConfig fields an index depends on (and its artifact version keys on)."""
+
+
+@dataclass
+class Anchor:
+    """A mapping frame's keypoints uv (N, 2), descriptors (N, D) and each keypoint's world
+    point (N, 3) (NaN where it is not used: unreliable depth, or not verified)."""
+
+    uv_N2: np.ndarray
+    desc_ND: np.ndarray
+    X_N3: np.ndarray
+
+
+def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
+    """World points of a view's keypoints from its depth map: (kept mask (N,), points (M, 3)).
+    A keypoint is kept where its depth is finite and positive, the opacity reaches
+    min_accumulation and (max_depth_step) it is not on a depth edge."""
+    # bilinear depth at the sub-pixel keypoint (remap's pixel centres are at integers)
+    mx, my = (uv_N2[:, 0] - 0.5).astype(np.float32), (uv_N2[:, 1] - 0.5).astype(np.float32)
+    d32 = depth.astype(np.float32)
+    z = cv2.remap(d32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    z = z.ravel().astype(np.float64)
+    a = cv2.remap(
+        acc.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+    ).ravel()
+    good = np.isfinite(z) & (z > 0) & (a >= config.min_accumulation)
+    if config.max_depth_step > 0:
+        k = np.ones((3, 3), np.uint8)
+        step = cv2.dilate(d32, k) / np.maximum(cv2.erode(d32, k), 1e-9) - 1
+        px = np.clip(uv_N2.astype(int), 0, [d32.shape[1] - 1, d32.shape[0] - 1])
+        good &= step[px[:, 1], px[:, 0]] <= config.max_depth_step
+    X = centre_3 + (geo.cam_directions(uv_N2[good], K_33) @ R_wfc_33.T) * z[good, None]
+    return good, X
+
+
+def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
+    """(H, W) bool: the pixels `lift` reads for keypoints at uv (each one's 3 x 3 block), so
+    a view's depth rendered there alone lifts its keypoints as the whole image would."""
+    mask = np.zeros((height, width), np.uint8)
+    px = np.clip(uv_N2.astype(int), 0, [width - 1, height - 1])
+    mask[px[:, 1], px[:, 0]] = 1
+    return cv2.dilate(mask, np.ones((3, 3), np.uint8)).astype(bool)
+
+
+def anchor_correspondences(query_feats, anchor: Anchor, config):
+    """2D-3D matches of the query (its keypoints and descriptors) to an anchor's lifted
+    keypoints by the config's matcher: (query uv (M, 2), world points (M, 3), matches)."""
+    pairs = match(query_feats[1], anchor.desc_ND, config)
+    X = anchor.X_N3[pairs[:, 1]]
+    keep = np.isfinite(X).all(1)
+    return query_feats[0][pairs[keep, 0]], X[keep], len(pairs)
+
+
+def verifying_matches(uv_N2, desc_ND, X_N3, views, config, max_px: float) -> list:
+    """For each of `views` ((uv, desc, K, R_wfc, centre) of frames at known poses): (keypoint
+    indices, their matched uv there) of the keypoints whose world point reprojects within
+    max_px of the keypoint it matches there (the config's matcher); a keypoint without a
+    world point (NaN) never does."""
+    out = []
+    for v_uv, v_desc, K, R, c in views:
+        pairs = match(desc_ND, v_desc, config)
+        pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
+        hit = reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px)
+        out.append((pairs[hit, 0], v_uv[pairs[hit, 1]]))
+    return out
+
+
+def confirmed(n: int, matches) -> np.ndarray:
+    """(n,) bool: the keypoints that `verifying_matches` found in at least one view."""
+    ok = np.zeros(n, bool)
+    for idx, _ in matches:
+        ok[idx] = True
+    return ok
+
+
+def depth_along_rays(origin_3, rays_N3, t0_N, matches, views, max_rel: float):
+    """(N,) distances t along rays origin + t * ray (unit rays) that best explain each ray's
+    `matches` in `views` at their known poses (as `verifying_matches` gives them): one
+    Gauss-Newton step of the reprojection error from t0 (the projection equations, each
+    view's weighted by its depth at t0), exact for exact matches. NaN where no view sees the
+    ray or where one pixel there moves t by more than max_rel of it (too little parallax)."""
+    num, den = np.zeros(len(rays_N3)), np.zeros(len(rays_N3))
+    for (idx, uv), (_, _, K, R, c) in zip(matches, views):
+        P = geo.projection_matrix(K, R, c)
+        a = rays_N3[idx] @ P[:, :3].T  # the projection is (b + t a) up to scale
+        b = P[:, :3] @ origin_3 + P[:, 3]
+        alpha, beta = a[:, :2] - uv * a[:, 2:], b[:2] - uv * b[2]
+        w = 1.0 / (b[2] + t0_N[idx] * a[:, 2]) ** 2  # residuals (pixels x depth) to pixels
+        np.add.at(num, idx, -w * (alpha * beta).sum(1))
+        np.add.at(den, idx, w * (alpha**2).sum(1))
+    ok = den > 0
+    t, per_px = np.full(len(rays_N3), np.nan), np.full(len(rays_N3), np.inf)
+    t[ok], per_px[ok] = num[ok] / den[ok], 1.0 / np.sqrt(den[ok])  # per_px: t moved by 1 px
+    t[~((t > 0) & (per_px <= max_rel * t))] = np.nan
+    return t
+
+
+def nearest_frames(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
+    """Indices of the k mapping poses nearest the estimate: centre distance over the scene
+    scale plus the angle between viewing directions in radians."""
+    dist = np.linalg.norm(centres_N3 - centre_3, axis=1) / max(scale, 1e-9)
+    cosang = np.clip(R_N33[:, :, 2] @ R_wfc_33[:, 2], -1, 1)
+    return np.argsort(dist + np.arccos(cosang))[:k]
+
+
+@dataclass
+class AnchorIndex:
+    """Every mapping frame as an anchor (`frames[j]`, frame j's pose R_N33[j], centres_N3[j]),
+    whether it passed its self-check (`trusted`), the check's rotation error in degrees and
+    translation error over the scene scale (`checks`, inf where its PnP failed), and per
+    keypoint whether its depth was reliable, it was verified and it was triangulated
+    (`flags[j]`, (N_j, 3) bool)."""
+
+    matcher: str
+    R_N33: np.ndarray
+    centres_N3: np.ndarray
+    frames: list[Anchor]
+    trusted: np.ndarray
+    checks: np.ndarray
+    flags: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def scale(self) -> float:
+        return geo.scene_scale(self.centres_N3)
+
+    def near(self, R_wfc_33, centre_3, count: int, retrieved=()) -> list[Anchor]:
+        """The trusted anchors among the `count` frames nearest the estimate and the frames
+        `retrieved` (indices from `retrieve`), nearest first, each once."""
+        idx = nearest_frames(R_wfc_33, centre_3, self.R_N33, self.centres_N3, self.scale, count)
+        idx = dict.fromkeys(int(j) for j in [*idx, *retrieved])
+        return [self.frames[j] for j in idx if self.trusted[j]]
+
+    def retrieve(self, query_feats, config) -> list[int]:
+        """The `config.retrieval` frames with the most matches to the query's keypoints."""
+        if config.retrieval <= 0:
+            return []
+        votes = np.array([len(match(query_feats[1], a.desc_ND, config)) for a in self.frames])
+        return [int(j) for j in np.argsort(-votes, kind="stable")[: config.retrieval]]
+
+
+def _self_check(j, feats, R_N33, centres_N3, scale, anchor: Anchor, cameras, config):
+    """(rotation error deg, translation error over scale) of the pose that frame j's lifted
+    keypoints give its nearest other frame, against that frame's known pose."""
+    k = int(nearest_frames(R_N33[j], centres_N3[j], R_N33, centres_N3, scale, 2)[1])
+    q_uv, q_X, _ = anchor_correspondences(feats[k], anchor, config)
+    R, c, _, _ = solve(q_uv, q_X, *cameras[k], config)
+    if R is None:
+        return np.inf, np.inf
+    return geo.rotation_error_deg(R, R_N33[k]), geo.translation_error(c, centres_N3[k]) / scale
+
+
+def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorIndex:
+    """The anchor index of mapping frames at poses R_N33 / centres_N3, whose RGB image and
+    intrinsics `view(j)` gives, lifted by `nerf`'s depth; `config`: a RefineConfig (its
+    INDEX_FIELDS). `progress(message)` hears of every tenth frame."""
+    n, scale = len(R_N33), geo.scene_scale(centres_N3)
+    feats, cameras = [], []
+    for j in range(n):
+        img, K = view(j)
+        feats.append(extract(img, config))
+        cameras.append((K, img.shape[1], img.shape[0]))
+    frames, flags, trusted, checks, t0 = [], [], np.zeros(n, bool), np.zeros((n, 2)), time.time()
+    for j in range(n):
+        (uv, desc), (K, w, h) = feats[j], cameras[j]
+        _, depth, acc = nerf.render_image(K, R_N33[j], centres_N3[j], w, h,
+                                          mask=keypoint_mask(uv, w, h))  # fmt: skip
+        lifted, X_good = lift(uv, depth, acc, K, R_N33[j], centres_N3[j], config)
+        X = np.full((len(uv), 3), np.nan)
+        X[lifted] = X_good
+        checks[j] = _self_check(j, feats, R_N33, centres_N3, scale, Anchor(uv, desc, X),
+                                cameras, config)  # fmt: skip
+        trusted[j] = checks[j, 0] <= config.anchor_max_rot_deg and (
+            checks[j, 1] <= config.anchor_max_trans_rel
+        )
+        verified, moved = lifted.copy(), np.zeros(len(uv), bool)
+        if config.anchor_verify_px > 0:
+            near = nearest_frames(R_N33[j], centres_N3[j], R_N33, centres_N3, scale,
+                                  1 + max(1, config.anchor_verify_frames))[1:]  # fmt: skip
+            views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in near]
+            hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
+            verified = confirmed(len(uv), hits)
+            if config.anchor_triangulate > 0:
+                rays = geo.cam_directions(uv, K) @ R_N33[j].T
+                t = depth_along_rays(centres_N3[j], rays, np.linalg.norm(X - centres_N3[j], axis=1),
+                                     hits, views, config.anchor_triangulate)  # fmt: skip
+                moved = verified & np.isfinite(t)
+                X[moved] = centres_N3[j] + rays[moved] * t[moved, None]
+            X[~verified] = np.nan
+        frames.append(Anchor(uv, desc, X))
+        flags.append(np.stack([lifted, verified, moved], 1))
+        if progress and ((j + 1) % 10 == 0 or j + 1 == n):
+            progress(f"anchor index: {j + 1}/{n} frames, {int(trusted[: j + 1].sum())} trusted "
+                     f"({time.time() - t0:.0f} s)")  # fmt: skip
+    return AnchorIndex(config.matcher, R_N33, centres_N3, frames, trusted, checks, flags)
