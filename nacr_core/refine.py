@@ -23,7 +23,8 @@ MATCHERS = ("sift", "xfeat")
 @dataclass(frozen=True)
 class RefineConfig:
     iterations: int = 3
-    """Render-match-PnP rounds at most."""
+    """Render-match-PnP rounds at most (`cpu`: 0, the anchors alone)
+    (docs/EXPERIMENTS.md: Anchor index and render rounds)."""
     matcher: str = "sift"
     """Keypoints and matching of NPR and its anchor index: `sift` (SIFT, Lowe's ratio test)
     or `xfeat` (XFeat's pretrained keypoints, mutual nearest neighbours)."""
@@ -59,8 +60,9 @@ class RefineConfig:
     query sees (a CRR pose turned around)."""
     retrieve_below: int = 1_000_000
     """Retrieval's frames are matched only where the joint PnP of the frames nearest the
-    estimate has fewer inliers than this (the default: always); a query whose CRR pose is
-    right keeps retrieval's cost, a match against every mapping frame, off its bill."""
+    estimate has fewer inliers than this (the default: always; `cpu`: 100); a query whose
+    CRR pose is right keeps retrieval's cost, a match against every mapping frame, off its
+    bill (docs/EXPERIMENTS.md: Anchor index and render rounds)."""
     joint_anchors: bool = True
     """Solve every render round's PnP jointly with the anchors' 2D-3D matches, so the rounds
     against renders keep the real-to-real matches
