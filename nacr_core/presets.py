@@ -49,14 +49,14 @@ PRESETS: dict[str, dict[str, dict]] = {
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (NPR threshold); anchor keypoints lifted
         # only where a neighbouring mapping frame confirms the depth (Anchor verification);
-        # the 4 mapping frames nearest the estimate as anchors (NPR anchors); their verified
+        # the 6 mapping frames nearest the estimate as anchors (NPR anchors); their verified
         # keypoints triangulated where 1 px fixes the depth to 3% (Triangulated anchor points);
         # no render rounds, and retrieval only where the nearest anchors' joint PnP keeps
         # fewer than 100 inliers (Anchor index and render rounds)
         "refine": {
             "max_error_px": 1.0,
             "anchor_verify_px": 0.5,
-            "anchors": 4,
+            "anchors": 6,
             "anchor_triangulate": 0.03,
             "iterations": 0,
             "retrieve_below": 100,

@@ -52,7 +52,7 @@ class RefineConfig:
     (docs/EXPERIMENTS.md: NPR settings)."""
     anchors: int = 2
     """Mapping frames nearest the estimate matched in the first round (0: renders only;
-    `cpu`: 4)
+    `cpu`: 6)
     (docs/EXPERIMENTS.md: NPR anchors)."""
     retrieval: int = 2
     """Mapping frames with the most SIFT matches to the query, matched as anchors too (0:

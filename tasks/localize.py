@@ -172,7 +172,8 @@ class LocalizeQueries(_Queries, _RegressorStage):
 
 
 class RefinePoses(_Queries, _RegressorStage):
-    """NPR: render at the estimate, match, lift with rendered depth, PnP; iterate."""
+    """NPR: PnP on the query's matches to the anchor index's frames near its CRR pose (and
+    retrieval's), then the render-match-PnP rounds the preset asks for."""
 
     CODE_VERSION = 13
     STAGE = "stage2"
@@ -207,10 +208,9 @@ class RefinePoses(_Queries, _RegressorStage):
             no_pose = refine.lost(ref, start)
             start = None if start is None else map_ids[start]
             seconds = time.time() - t0 + row["seconds"]
-            steps = {} if ref is None else {
-                "renders": ref.steps["renders"],
-                **{f"seconds_{s}": ref.steps[s] for s in dc.NPR_STEPS},
-            }  # fmt: skip
+            steps = {f"seconds_{s}": ref.steps[s] for s in dc.NPR_STEPS} if ref else {}
+            if ref:
+                steps["renders"] = ref.steps["renders"]
             if no_pose:
                 note = f"no CRR pose to refine ({row['note']})"
                 if ref is not None:
@@ -234,18 +234,13 @@ class RefinePoses(_Queries, _RegressorStage):
                 )
             )
         dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
-        refined = [r for r in rows if "renders" in r]
+        npr_s = [r["seconds"] - crr[r["frame_id"]][3]["seconds"] for r in rows]
+        renders = [r["renders"] for r in rows if "renders" in r]
         return {
             "refined": sum(r["status"] == "refined" for r in rows),
             "queries": len(rows),
-            "npr_seconds_per_query": float(
-                np.mean([r["seconds"] - crr[r["frame_id"]][3]["seconds"] for r in rows])
-            )
-            if rows
-            else None,  # fmt: skip
-            "renders_per_query": float(np.mean([r["renders"] for r in refined]))
-            if refined
-            else None,
+            "npr_seconds_per_query": float(np.mean(npr_s)) if rows else None,
+            "renders_per_query": float(np.mean(renders)) if renders else None,
         }
 
 

@@ -81,16 +81,17 @@ def test_npr_from_the_index_recovers_a_pose_far_off():
     query = (renderer.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8)
     R0 = R @ geo.rotation_from_axis_angle(np.deg2rad(30) * np.array([0.0, 1.0, 0.0]))
     c0 = c + np.array([1.0, -0.6, 0.3]) * 0.3 / np.linalg.norm([1.0, -0.6, 0.3])
-    ref, start = refine.refine_query(renderer, index, query, K, R0, c0, rc)
+    rounds = dataclasses.replace(rc, iterations=3)
+    ref, start = refine.refine_query(renderer, index, query, K, R0, c0, rounds)
     assert start is None and ref.refined, ref.note
     assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.1
     assert geo.translation_error(ref.centre_3, c) < 0.002
     assert set(ref.steps) == {*refine.STEPS, "renders"}
     assert 0 < sum(ref.steps[s] for s in refine.STEPS) <= ref.seconds + 1e-3
-    assert ref.steps["renders"] <= 1 + rc.iterations
-    # without render rounds NPR renders nothing, and lands from the anchors alone
-    flat = dataclasses.replace(rc, iterations=0)
-    ref0, _ = refine.refine_query(renderer, index, query, K, R0, c0, flat)
+    assert 1 <= ref.steps["renders"] <= 1 + rounds.iterations
+    # without render rounds (`cpu`) NPR renders nothing, and lands from the anchors alone
+    assert rc.iterations == 0
+    ref0, _ = refine.refine_query(renderer, index, query, K, R0, c0, rc)
     assert ref0.refined and ref0.steps["renders"] == 0 and ref0.steps["render"] == 0
     assert geo.rotation_error_deg(ref0.R_world_from_cam_33, R) < 0.5
 
