@@ -56,8 +56,9 @@ def pose_summary(fs, idx, Rs, cs, scale: float) -> dict:
     """Median rotation (deg), translation and its part along the viewing axis (fractions of
     scale) of poses Rs, cs against frames idx's true poses, and the recalls at 2% / 2 deg and
     5% / 5 deg."""
-    err = metrics.pose_errors([fs.frame_ids[i] for i in idx], Rs, cs, fs.R_N33[idx],
-                              fs.centres_N3[idx])  # fmt: skip
+    err = metrics.pose_errors(
+        [fs.frame_ids[i] for i in idx], Rs, cs, fs.R_N33[idx], fs.centres_N3[idx]
+    )
     s = metrics.summarise(err, scale, False, 0.0)
     out = {k: s[f"median_{k}"] for k in ("rot_deg", "trans_rel", "trans_along_rel")}
     return {
@@ -72,10 +73,13 @@ def nearest_pose_summary(fs, train, test, scale: float) -> dict:
     distance over the scale plus viewing angle, as NPR's anchors): what a perfect image
     retrieval would reach. A regressor no better than this only recognises mapping views."""
     near = [
-        train[anchors.nearest_frames(fs.R_N33[i], fs.centres_N3[i], fs.R_N33[train],
-                                     fs.centres_N3[train], scale, 1)[0]]
+        train[
+            anchors.nearest_frames(
+                fs.R_N33[i], fs.centres_N3[i], fs.R_N33[train], fs.centres_N3[train], scale, 1
+            )[0]
+        ]
         for i in test
-    ]  # fmt: skip
+    ]
     return pose_summary(fs, test, fs.R_N33[near], fs.centres_N3[near], scale)
 
 
@@ -86,8 +90,9 @@ def followed(est_3, source_3, true_3) -> float:
     return float((np.asarray(est_3) - source_3) @ step / (step @ step))
 
 
-def probe_summary(model, fs, idx, scale: float, config, demo_config, move: float, turn: float,
-                  seed: int = 0) -> dict:  # fmt: skip
+def probe_summary(
+    model, fs, idx, scale: float, config, demo_config, move: float, turn: float, seed: int = 0
+) -> dict:
     """CRR on exact views of the demo room from mapping poses idx moved by `move` (a fraction
     of the scale) in random directions and turned by `turn` degrees about random axes: the
     medians of the errors against those poses, and of how much of the move and of the turn
@@ -116,13 +121,29 @@ def probe_summary(model, fs, idx, scale: float, config, demo_config, move: float
     def median(x):
         return float(np.median(x)) if x else None
 
-    return {"probe_move": move, "probe_turn_deg": turn, "probes": len(idx), "failed": failed,
-            "rot_deg": median(err_R), "trans_rel": median(err_c),
-            "move_followed": median(f_move), "turn_followed": median(f_turn)}  # fmt: skip
+    return {
+        "probe_move": move,
+        "probe_turn_deg": turn,
+        "probes": len(idx),
+        "failed": failed,
+        "rot_deg": median(err_R),
+        "trans_rel": median(err_c),
+        "move_followed": median(f_move),
+        "turn_followed": median(f_turn),
+    }
 
 
-def run_scene(scene, preset, out: Path, variants, seeds, n_frames: int, stage: str,
-              probes=(), regressors=({},)):  # fmt: skip
+def run_scene(
+    scene,
+    preset,
+    out: Path,
+    variants,
+    seeds,
+    n_frames: int,
+    stage: str,
+    probes=(),
+    regressors=({},),
+):
     import pipeline
 
     with roots(data_root_for(scene, out), out / "artifacts", preset):
@@ -142,9 +163,16 @@ def run_scene(scene, preset, out: Path, variants, seeds, n_frames: int, stage: s
         if probes and demo_config is None:
             print(f"--probe: {scene} is not the demo room; no probes", file=sys.stderr)
         rows = []
-        runs = [(None, None, None)] if variants is None else [
-            (reg, overrides, seed) for reg in regressors for overrides in variants for seed in seeds
-        ]  # fmt: skip
+        runs = (
+            [(None, None, None)]
+            if variants is None
+            else [
+                (reg, overrides, seed)
+                for reg in regressors
+                for overrides in variants
+                for seed in seeds
+            ]
+        )
         for reg, overrides, seed in runs:
             t0 = time.time()
             peak = PeakMemory()
@@ -156,11 +184,14 @@ def run_scene(scene, preset, out: Path, variants, seeds, n_frames: int, stage: s
                 with peak:
                     model = stage1.initial_model(fs, real, config)
                     log = training.train(
-                        model, real, syn, dataclasses.replace(base, **overrides), seed=seed,
+                        model,
+                        real,
+                        syn,
+                        dataclasses.replace(base, **overrides),
+                        seed=seed,
                         progress=lambda m: print(f"  {scene}: {m}", file=sys.stderr, flush=True),
-                    )  # fmt: skip
-                label = (f"stage1 {json.dumps({**reg, **overrides}, sort_keys=True)} "
-                         f"seed {seed}")  # fmt: skip
+                    )
+                label = f"stage1 {json.dumps({**reg, **overrides}, sort_keys=True)} seed {seed}"
                 dir_err = [r["value"] for r in log if r["metric"] == "dir_err_deg"][-1]
             train_s = time.time() - t0
             mapping = crr_summary(model, fs, spread, scale, cfg)
@@ -193,8 +224,17 @@ def run_scene(scene, preset, out: Path, variants, seeds, n_frames: int, stage: s
             )
             print(json.dumps(rows[-1]), flush=True)
             for p in probes if demo_config else ():
-                pr = probe_summary(model, fs, spread, scale, cfg, demo_config, p.get("move", 0.0),
-                                   p.get("turn", 0.0), seed or 0)  # fmt: skip
+                pr = probe_summary(
+                    model,
+                    fs,
+                    spread,
+                    scale,
+                    cfg,
+                    demo_config,
+                    p.get("move", 0.0),
+                    p.get("turn", 0.0),
+                    seed or 0,
+                )
                 rows.append({"bench": "fit-probe", "scene": scene, "variant": label, **pr})
                 print(json.dumps(rows[-1]), flush=True)
         return rows
@@ -214,18 +254,45 @@ def main(argv=None) -> list[dict]:
     rows = []
     for scene in present(args.scenes):
         rows += run_scene(
-            scene, args.preset, args.out, args.train, args.seed or [0], args.frames, args.stage,
-            args.probe, args.regressor or [{}],
-        )  # fmt: skip
-    keys = ["scene", "variant", "mapping_rot_deg", "mapping_trans_rel", "query_rot_deg",
-            "query_trans_rel", "query_recall_2pct_2deg", "query_recall_5pct_5deg",
-            "nearest_rot_deg", "nearest_trans_rel", "crr_s_per_query", "train_s",
-            "train_peak_rss_mb"]  # fmt: skip
+            scene,
+            args.preset,
+            args.out,
+            args.train,
+            args.seed or [0],
+            args.frames,
+            args.stage,
+            args.probe,
+            args.regressor or [{}],
+        )
+    keys = [
+        "scene",
+        "variant",
+        "mapping_rot_deg",
+        "mapping_trans_rel",
+        "query_rot_deg",
+        "query_trans_rel",
+        "query_recall_2pct_2deg",
+        "query_recall_5pct_5deg",
+        "nearest_rot_deg",
+        "nearest_trans_rel",
+        "crr_s_per_query",
+        "train_s",
+        "train_peak_rss_mb",
+    ]
     print("\n" + table([r for r in rows if r["bench"] == "fit"], keys))
     probe_rows = [r for r in rows if r["bench"] == "fit-probe"]
     if probe_rows:
-        keys = ["scene", "variant", "probe_move", "probe_turn_deg", "rot_deg", "trans_rel",
-                "move_followed", "turn_followed", "failed"]  # fmt: skip
+        keys = [
+            "scene",
+            "variant",
+            "probe_move",
+            "probe_turn_deg",
+            "rot_deg",
+            "trans_rel",
+            "move_followed",
+            "turn_followed",
+            "failed",
+        ]
         print("\n" + table(probe_rows, keys))
     return rows
 

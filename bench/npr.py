@@ -36,8 +36,9 @@ def map_dirs(scene: str, preset: str, out: Path) -> dict[str, Path]:
     with roots(data_root_for(scene, out), out / "artifacts", preset):
         task = pipeline.RefinePoses(scene=scene)
         names = ("IngestScene", "FitNerf", "BuildAnchorIndex", "LocalizeQueries")
-        if not luigi.build([task.requires()[n] for n in names], local_scheduler=True,
-                           log_level="WARNING"):  # fmt: skip
+        if not luigi.build(
+            [task.requires()[n] for n in names], local_scheduler=True, log_level="WARNING"
+        ):
             raise RuntimeError(f"could not build the map of {scene}")
         return {n: task.upstream_dir(n) for n in names}
 
@@ -54,8 +55,9 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
     cfg = presets.resolve(preset, "refine", refine.RefineConfig, **overrides)
     t0 = time.time()
     if set(overrides) & set(anchors.INDEX_FIELDS):
-        index = anchors.build_index(model, lambda j: fs.nerf_view(train[j]), fs.R_N33[train],
-                                    fs.centres_N3[train], cfg)  # fmt: skip
+        index = anchors.build_index(
+            model, lambda j: fs.nerf_view(train[j]), fs.R_N33[train], fs.centres_N3[train], cfg
+        )
         index_s, index_mb = time.time() - t0, None
     else:
         index = read_index(dirs["BuildAnchorIndex"])[0]
@@ -64,8 +66,8 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
     Rs, cs, steps, t0 = [], [], [], time.time()
     for i in test:
         query, K = fs.nerf_view(i)
-        _, R, c, _ = crr[fs.frame_ids[i]]
-        ref, start = refine.refine_query(model, index, query, K, R, c, cfg)
+        est = crr[fs.frame_ids[i]]
+        ref, start = refine.refine_query(model, index, query, K, est.R, est.centre, cfg)
         # as RefinePoses: an unrefined query keeps CRR's pose (`refine.lost`)
         none = refine.lost(ref, start)
         Rs.append(None if none else ref.R_world_from_cam_33)
@@ -76,8 +78,10 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
     fids = [fs.frame_ids[i] for i in test]
     err = metrics.pose_errors(fids, Rs, cs, fs.R_N33[test], fs.centres_N3[test])
     summary = metrics.summarise(err, geo.scene_scale(fs.centres_N3[train]), False, secs)
-    mean = {k: float(np.mean([s[k] for s in steps])) if steps else None
-            for k in (*refine.STEPS, "renders")}  # fmt: skip
+    mean = {
+        k: float(np.mean([s[k] for s in steps])) if steps else None
+        for k in (*refine.STEPS, "renders")
+    }
     return {
         "bench": "npr",
         "scene": scene,
@@ -103,8 +107,16 @@ def main(argv=None) -> list[dict]:
         for overrides in args.variant or [{}]:
             rows.append(run_variant(scene, dirs, args.preset, overrides))
             print(json.dumps(rows[-1]), flush=True)
-    keys = ["scene", "variant", "median_rot_deg", "median_trans_rel", "seconds_per_query",
-            *(f"{s}_s" for s in refine.STEPS), "renders", "index_s"]  # fmt: skip
+    keys = [
+        "scene",
+        "variant",
+        "median_rot_deg",
+        "median_trans_rel",
+        "seconds_per_query",
+        *(f"{s}_s" for s in refine.STEPS),
+        "renders",
+        "index_s",
+    ]
     print("\n" + table(rows, keys))
     return rows
 

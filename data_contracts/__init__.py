@@ -223,7 +223,7 @@ CONTRACTS = {
         ANCHOR_POINTS,
         ERRORS,
         TRAIN_LOG,
-    )  # fmt: skip
+    )
 }
 
 

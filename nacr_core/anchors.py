@@ -82,10 +82,10 @@ def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
 def anchor_correspondences(query_feats, anchor: Anchor, config):
     """2D-3D matches of the query (its keypoints and descriptors) to an anchor's lifted
     keypoints by the config's matcher: (query uv (M, 2), world points (M, 3), matches)."""
-    pairs = match(query_feats[1], anchor.desc_ND, config)
+    pairs = match(query_feats.desc, anchor.desc_ND, config)
     X = anchor.X_N3[pairs[:, 1]]
     keep = np.isfinite(X).all(1)
-    return query_feats[0][pairs[keep, 0]], X[keep], len(pairs)
+    return query_feats.uv[pairs[keep, 0]], X[keep], len(pairs)
 
 
 def verifying_matches(uv_N2, desc_ND, X_N3, views, config, max_px: float) -> list:
@@ -171,7 +171,7 @@ class AnchorIndex:
         """The `config.retrieval` frames with the most matches to the query's keypoints."""
         if config.retrieval <= 0:
             return []
-        votes = np.array([len(match(query_feats[1], a.desc_ND, config)) for a in self.frames])
+        votes = np.array([len(match(query_feats.desc, a.desc_ND, config)) for a in self.frames])
         return [int(j) for j in np.argsort(-votes, kind="stable")[: config.retrieval]]
 
 
@@ -186,6 +186,32 @@ def _self_check(j, feats, R_N33, centres_N3, scale, anchor: Anchor, cameras, con
     return geo.rotation_error_deg(R, R_N33[k]), geo.translation_error(c, centres_N3[k]) / scale
 
 
+def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, scale, config):
+    """Frame j's anchor, its keypoints' flags (depth reliable, verified, triangulated) and its
+    self-check (rotation deg, translation over scale)."""
+    (uv, desc), (K, w, h), R, c = feats[j], cameras[j], R_N33[j], centres_N3[j]
+    _, depth, acc = nerf.render_image(K, R, c, w, h, mask=keypoint_mask(uv, w, h))
+    lifted, X_good = lift(uv, depth, acc, K, R, c, config)
+    X = np.full((len(uv), 3), np.nan)
+    X[lifted] = X_good
+    check = _self_check(j, feats, R_N33, centres_N3, scale, Anchor(uv, desc, X), cameras, config)
+    verified, moved = lifted.copy(), np.zeros(len(uv), bool)
+    if config.anchor_verify_px > 0:
+        count = 1 + max(1, config.anchor_verify_frames)  # the nearest is the frame itself
+        near = nearest_frames(R, c, R_N33, centres_N3, scale, count)[1:]
+        views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in near]
+        hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
+        verified = confirmed(len(uv), hits)
+        if config.anchor_triangulate > 0:
+            rays = geo.cam_directions(uv, K) @ R.T
+            t0 = np.linalg.norm(X - c, axis=1)
+            t = depth_along_rays(c, rays, t0, hits, views, config.anchor_triangulate)
+            moved = verified & np.isfinite(t)
+            X[moved] = c + rays[moved] * t[moved, None]
+        X[~verified] = np.nan
+    return Anchor(uv, desc, X), np.stack([lifted, verified, moved], 1), check
+
+
 def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorIndex:
     """The anchor index of mapping frames at poses R_N33 / centres_N3, whose RGB image and
     intrinsics `view(j)` gives, lifted by `nerf`'s depth; `config`: a RefineConfig (its
@@ -196,36 +222,14 @@ def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorI
         img, K = view(j)
         feats.append(extract(img, config))
         cameras.append((K, img.shape[1], img.shape[0]))
-    frames, flags, trusted, checks, t0 = [], [], np.zeros(n, bool), np.zeros((n, 2)), time.time()
+    frames, flags, checks, t0 = [], [], np.zeros((n, 2)), time.time()
     for j in range(n):
-        (uv, desc), (K, w, h) = feats[j], cameras[j]
-        _, depth, acc = nerf.render_image(K, R_N33[j], centres_N3[j], w, h,
-                                          mask=keypoint_mask(uv, w, h))  # fmt: skip
-        lifted, X_good = lift(uv, depth, acc, K, R_N33[j], centres_N3[j], config)
-        X = np.full((len(uv), 3), np.nan)
-        X[lifted] = X_good
-        checks[j] = _self_check(j, feats, R_N33, centres_N3, scale, Anchor(uv, desc, X),
-                                cameras, config)  # fmt: skip
-        trusted[j] = checks[j, 0] <= config.anchor_max_rot_deg and (
-            checks[j, 1] <= config.anchor_max_trans_rel
-        )
-        verified, moved = lifted.copy(), np.zeros(len(uv), bool)
-        if config.anchor_verify_px > 0:
-            near = nearest_frames(R_N33[j], centres_N3[j], R_N33, centres_N3, scale,
-                                  1 + max(1, config.anchor_verify_frames))[1:]  # fmt: skip
-            views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in near]
-            hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
-            verified = confirmed(len(uv), hits)
-            if config.anchor_triangulate > 0:
-                rays = geo.cam_directions(uv, K) @ R_N33[j].T
-                t = depth_along_rays(centres_N3[j], rays, np.linalg.norm(X - centres_N3[j], axis=1),
-                                     hits, views, config.anchor_triangulate)  # fmt: skip
-                moved = verified & np.isfinite(t)
-                X[moved] = centres_N3[j] + rays[moved] * t[moved, None]
-            X[~verified] = np.nan
-        frames.append(Anchor(uv, desc, X))
-        flags.append(np.stack([lifted, verified, moved], 1))
+        a, f, checks[j] = _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, scale, config)
+        frames.append(a)
+        flags.append(f)
         if progress and ((j + 1) % 10 == 0 or j + 1 == n):
-            progress(f"anchor index: {j + 1}/{n} frames, {int(trusted[: j + 1].sum())} trusted "
-                     f"({time.time() - t0:.0f} s)")  # fmt: skip
+            progress(f"anchor index: {j + 1}/{n} frames ({time.time() - t0:.0f} s)")
+    trusted = (checks[:, 0] <= config.anchor_max_rot_deg) & (
+        checks[:, 1] <= config.anchor_max_trans_rel
+    )
     return AnchorIndex(config.matcher, R_N33, centres_N3, frames, trusted, checks, flags)

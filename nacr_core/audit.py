@@ -117,9 +117,13 @@ def audit_orientation(images, K_N33, R_N33, centres_N3, config: AuditConfig) -> 
             F = fundamental(K_N33[a], R_N33[a], centres_N3[a], K_N33[b], R_N33[b], centres_N3[b])
             (ha, wa), (hb, wb) = images[a].shape[:2], images[b].shape[:2]
             agree = _pair_agreement(
-                feats[a][0][mt[:, 0]], feats[b][0][mt[:, 1]], (wa, ha), (wb, hb),
-                F, config.max_sampson_px,
-            )  # fmt: skip
+                feats[a][0][mt[:, 0]],
+                feats[b][0][mt[:, 1]],
+                (wa, ha),
+                (wb, hb),
+                F,
+                config.max_sampson_px,
+            )
             good = agree >= config.min_agreement
             worst_good = agree[good].min() if good.any() else 0.0
             if not good.any() or agree[~good].max(initial=0) > worst_good / 2:

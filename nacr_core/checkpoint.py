@@ -25,8 +25,12 @@ def save(path: Path | None, step: int, model, opt, sched, **state) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    common = {"model": model.state_dict(), "opt": opt.state_dict(),
-              "sched": sched.state_dict(), "torch_rng": torch.get_rng_state()}  # fmt: skip
+    common = {
+        "model": model.state_dict(),
+        "opt": opt.state_dict(),
+        "sched": sched.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+    }
     torch.save({"step": step, **common, **state}, tmp)
     os.replace(tmp, path)
 

@@ -92,9 +92,13 @@ def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> Clas
     if not pts:
         none = np.zeros(0, int)
         return ClassicalMap(
-            np.zeros((0, 3)), np.zeros((0, 128), np.float32), none, none, np.zeros((0, 2, 2)),
+            np.zeros((0, 3)),
+            np.zeros((0, 128), np.float32),
+            none,
+            none,
+            np.zeros((0, 2, 2)),
             np.zeros(0),
-        )  # fmt: skip
+        )
     return ClassicalMap(*(np.concatenate(a) for a in (pts, descs, owners, others, uvs, angles)))
 
 

@@ -194,8 +194,11 @@ def check_mappable(scene: Scene, long_side: int) -> None:
     values, counts = np.unique(np.array(sizes), axis=0, return_counts=True)
     if len(values) > 1:
         common = tuple(int(v) for v in values[counts.argmax()])
-        odd = [f"{f.image_path.name} ({f.width}x{f.height})" for f, s in zip(scene.frames, sizes)
-               if s != common]  # fmt: skip
+        odd = [
+            f"{f.image_path.name} ({f.width}x{f.height})"
+            for f, s in zip(scene.frames, sizes)
+            if s != common
+        ]
         raise SceneError(
             f"{scene.root}: images of more than one aspect ratio; most come to "
             f"{common[0]}x{common[1]} at the working resolution, these do not: {listing(odd)}"
@@ -222,9 +225,11 @@ def list_images(folder: Path, ignored: list[str], root: Path, keep=()) -> list[P
     if other:
         log.warning(
             "%s: %d files are not images (suffixes OpenCV reads: %s) and are ignored: %s",
-            folder, len(other), " ".join(sorted(IMAGE_SUFFIXES)),
+            folder,
+            len(other),
+            " ".join(sorted(IMAGE_SUFFIXES)),
             listing(p.name for p in other),
-        )  # fmt: skip
+        )
         ignored += [str(p.relative_to(root)) for p in other]
     return [p for p in files if is_image(p)]
 
@@ -584,15 +589,20 @@ def fix_orientation(scene: Scene, config: audit.AuditConfig) -> dict:
     if turned:
         log.warning(
             "%s: %d images agree with their poses only turned by 180 degrees; ingest turns "
-            "them back: %s", scene.name, len(turned), ", ".join(turned),
-        )  # fmt: skip
+            "them back: %s",
+            scene.name,
+            len(turned),
+            ", ".join(turned),
+        )
     unverified = [f.frame_id for f, v in zip(scene.frames, res.verified_N) if not v]
     if unverified:
         log.warning(
             "%s: the orientation audit could verify %d images against no neighbour (too few "
-            "matches); their orientation is taken as stored: %s", scene.name, len(unverified),
+            "matches); their orientation is taken as stored: %s",
+            scene.name,
+            len(unverified),
             listing(unverified),
-        )  # fmt: skip
+        )
     return {
         "rotated_180": turned,
         "orientation_unverified": int((~res.verified_N).sum()),
@@ -608,9 +618,10 @@ def exif_rotated(frames: list[Frame]) -> list[str]:
         log.warning(
             "%d images carry an EXIF orientation flag, which NaCR ignores: poses belong to "
             "the stored pixels (rotate the files themselves if the poses were made from the "
-            "turned images): %s", len(flagged),
+            "turned images): %s",
+            len(flagged),
             listing(f.image_path for f in flagged),
-        )  # fmt: skip
+        )
     return [f.frame_id for f in flagged]
 
 

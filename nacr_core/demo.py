@@ -106,10 +106,7 @@ def cast(origins_N3: np.ndarray, dirs_N3: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def render(K_33, R_wfc_33, centre_3, width, height, seed, gain_3=(1.0, 1.0, 1.0)):
     """RGB float image of the room seen by a pinhole camera (one ray per pixel centre)."""
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    uv = np.stack([u.ravel(), v.ravel()], 1)
-    d = geo.cam_directions(uv, K_33) @ R_wfc_33.T
-    o = np.broadcast_to(centre_3, d.shape)
+    o, d = geo.pixel_rays(K_33, R_wfc_33, centre_3, width, height)
     t, surf = cast(o, d)
     col = surface_colour(o + t[:, None] * d, surf, seed) * np.asarray(gain_3)
     return np.clip(col, 0, 1).reshape(height, width, 3)
@@ -152,8 +149,9 @@ def view(config: DemoConfig, R_wfc_33, centre_3, size_wh=None, gain_3=(1.0, 1.0,
     the generated size and rounded). `size_wh`: then shrunk as ingest shrinks a frame to its
     working size (area interpolation): the exact image of a pose the capture lacks, to probe
     a regressor with (`bench.fit --probe`)."""
-    img = render(intrinsics(config), R_wfc_33, centre_3, config.width, config.height,
-                 config.seed, gain_3)  # fmt: skip
+    img = render(
+        intrinsics(config), R_wfc_33, centre_3, config.width, config.height, config.seed, gain_3
+    )
     img = (img * 255).round().astype(np.uint8)
     if size_wh is None or tuple(size_wh) == (config.width, config.height):
         return img
@@ -240,23 +238,3 @@ def _generate(root: Path, config: DemoConfig) -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(old, ignore_errors=True)
-
-
-class AnalyticRenderer:
-    """The demo room as an exact renderer with the NeRF's `render_image` interface (RGB,
-    depth along the unit ray, accumulation), for checking NPR against known geometry."""
-
-    def __init__(self, seed: int = 0, gain_3=(1.0, 1.0, 1.0)):
-        self.seed, self.gain = seed, gain_3
-
-    def render_image(self, K_33, R_wfc_33, centre_3, width, height, appearance=None, mask=None):
-        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-        d = geo.cam_directions(np.stack([u.ravel(), v.ravel()], 1), K_33) @ R_wfc_33.T
-        o = np.broadcast_to(centre_3, d.shape)
-        t, surf = cast(o, d)
-        rgb = np.clip(surface_colour(o + t[:, None] * d, surf, self.seed) * self.gain, 0, 1)
-        rgb, t = rgb.reshape(height, width, 3), t.reshape(height, width)
-        acc = np.ones((height, width))
-        if mask is not None:  # as SceneNerf.render_image: nothing outside the mask
-            rgb[~mask], t[~mask], acc[~mask] = 0.0, np.nan, 0.0
-        return rgb, t, acc

@@ -157,6 +157,14 @@ def cam_directions(uv_N2: np.ndarray, K_33: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def pixel_rays(K_33, R_wfc_33, centre_3, width, height) -> tuple[np.ndarray, np.ndarray]:
+    """World origins and unit directions (H*W, 3) through every pixel centre (row-major)."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    d = cam_directions(uv, K_33) @ np.asarray(R_wfc_33).T
+    return np.broadcast_to(np.asarray(centre_3, float), d.shape).copy(), d
+
+
 def projection_matrix(K_33, R_wfc_33, centre_3) -> np.ndarray:
     """The 3x4 camera matrix K [R_cw | t_cw] of a camera given world-from-camera R and centre."""
     R_cw, t_cw = invert_rt(R_wfc_33, centre_3)

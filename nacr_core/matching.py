@@ -5,15 +5,25 @@ similarity). PnP by pycolmap's LO-RANSAC with refinement."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
 from . import geometry as geo
 
+
+class Features(NamedTuple):
+    """An image's keypoints uv (N, 2) (pixel centres at +0.5) and descriptors (N, D)."""
+
+    uv: np.ndarray
+    desc: np.ndarray
+
+
 _SIFT: dict[float, cv2.SIFT] = {}
 
 
-def features(rgb: np.ndarray, contrast: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
+def features(rgb: np.ndarray, contrast: float = 0.04) -> Features:
     """SIFT keypoints uv (N, 2) (pixel centres at +0.5, OpenCV's at integers) and
     descriptors (N, 128) of an RGB uint8 image; `contrast`: SIFT's contrast threshold
     (OpenCV's default 0.04)."""
@@ -21,7 +31,7 @@ def features(rgb: np.ndarray, contrast: float = 0.04) -> tuple[np.ndarray, np.nd
         _SIFT[contrast] = cv2.SIFT_create(contrastThreshold=contrast)
     kp, desc = _SIFT[contrast].detectAndCompute(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
     uv = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2) + 0.5
-    return uv, desc if desc is not None else np.zeros((0, 128), np.float32)
+    return Features(uv, desc if desc is not None else np.zeros((0, 128), np.float32))
 
 
 def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
@@ -40,7 +50,7 @@ def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndar
 _XFEAT: dict[str, object] = {}
 
 
-def xfeat_features(rgb: np.ndarray, top_k: int) -> tuple[np.ndarray, np.ndarray]:
+def xfeat_features(rgb: np.ndarray, top_k: int) -> Features:
     """XFeat's keypoints uv (N, 2) (pixel centres at +0.5) and unit descriptors (N, 64) of an
     RGB uint8 image, at most top_k, strongest first. The image is padded to XFeat's multiple
     of 32 rather than resized, so that keypoints keep the image's pixel grid; keypoints in
@@ -62,7 +72,7 @@ def xfeat_features(rgb: np.ndarray, top_k: int) -> tuple[np.ndarray, np.ndarray]
     uv = out["keypoints"].cpu().numpy().astype(np.float64) + 0.5
     desc = out["descriptors"].cpu().numpy().astype(np.float32)
     inside = (uv[:, 0] < w) & (uv[:, 1] < h)
-    return uv[inside], desc[inside]
+    return Features(uv[inside], desc[inside])
 
 
 def mutual_pairs(desc_a: np.ndarray, desc_b: np.ndarray, min_cossim: float) -> np.ndarray:
@@ -76,7 +86,7 @@ def mutual_pairs(desc_a: np.ndarray, desc_b: np.ndarray, min_cossim: float) -> n
     return np.stack([i, ab[i]], 1)
 
 
-def extract(rgb: np.ndarray, config) -> tuple[np.ndarray, np.ndarray]:
+def extract(rgb: np.ndarray, config) -> Features:
     """Keypoints and descriptors of the config's matcher."""
     if config.matcher == "xfeat":
         return xfeat_features(rgb, config.xfeat_top_k)

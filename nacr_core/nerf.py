@@ -484,7 +484,7 @@ class SceneNerf(nn.Module):
         """RGB (H, W, 3) in [0, 1], depth (H, W) along each pixel's unit ray and accumulated
         opacity (H, W), as numpy arrays. With `mask` (H, W) bool only those pixels are
         rendered; the others are RGB 0, depth NaN, opacity 0."""
-        o, d = pixel_rays(K_33, R_wfc_33, centre_3, width, height)
+        o, d = geo.pixel_rays(K_33, R_wfc_33, centre_3, width, height)
         keep = np.ones(len(o), bool) if mask is None else np.asarray(mask, bool).ravel()
         hw = (height, width)
         rgb, depth, acc = (
@@ -523,14 +523,6 @@ class SceneNerf(nn.Module):
         model = cls(cfg, blob["num_images"])
         model.load_state_dict(blob["state"])
         return model.to(device).eval()
-
-
-def pixel_rays(K_33, R_wfc_33, centre_3, width, height):
-    """World origins and unit directions through every pixel centre (row-major)."""
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    uv = np.stack([u.ravel(), v.ravel()], 1)
-    d = geo.cam_directions(uv, K_33) @ np.asarray(R_wfc_33).T
-    return np.broadcast_to(np.asarray(centre_3, float), d.shape).copy(), d
 
 
 def normalisation(

@@ -143,8 +143,8 @@ def correspondences(query_feats, src_rgb, src_depth, src_acc, src_K_33, src_R, s
     Returns (query uv (M, 2), world points (M, 3), matches, note)."""
     none = np.zeros((0, 2)), np.zeros((0, 3))
     s_all, s_desc = extract(src_rgb, config)
-    pairs = match(query_feats[1], s_desc, config)
-    q_uv, s_uv = query_feats[0][pairs[:, 0]], s_all[pairs[:, 1]]
+    pairs = match(query_feats.desc, s_desc, config)
+    q_uv, s_uv = query_feats.uv[pairs[:, 0]], s_all[pairs[:, 1]]
     n = len(q_uv)
     if n < config.min_inliers:
         return *none, n, f"{n} matches (< {config.min_inliers})"
@@ -278,8 +278,10 @@ def refine_query(
     must not report the start frame's own pose as the query's. An index built with another
     matcher than `config.matcher` is refused (ValueError)."""
     if index.matcher != config.matcher:
-        raise ValueError(f"the anchor index was built with the {index.matcher!r} matcher; "
-                         f"NPR is set to {config.matcher!r}: rebuild the index")  # fmt: skip
+        raise ValueError(
+            f"the anchor index was built with the {index.matcher!r} matcher; "
+            f"NPR is set to {config.matcher!r}: rebuild the index"
+        )
     t0, clock = time.time(), _Clock()
     with clock("features"):
         feats = extract(query_rgb, config)
@@ -298,7 +300,8 @@ def refine_query(
         def more():
             return index.near(R_wfc_33, centre_3, 0, index.retrieve(feats, config))
 
-    ref = refine(nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors, feats,
-                 clock, more)  # fmt: skip
+    ref = refine(
+        nerf, query_rgb, K_33, R_wfc_33, centre_3, config, appearance, anchors, feats, clock, more
+    )
     ref.seconds = time.time() - t0  # the query's features and retrieval included
     return ref, start

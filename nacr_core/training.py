@@ -351,8 +351,9 @@ def train(
                 + f" ({el:.0f} s)"
             )
         if step % ckpt.interval(config.steps) == 0 and step < config.steps:
-            ckpt.save(checkpoint, step, model, opt, sched, rng=rng.bit_generator.state,
-                      rows=rows, acc=acc)  # fmt: skip
+            ckpt.save(
+                checkpoint, step, model, opt, sched, rng=rng.bit_generator.state, rows=rows, acc=acc
+            )
     model.eval()
     return rows
 

@@ -3,8 +3,8 @@
 - MapScene: a scene's map (ingest, NeRF, anchor index, views, references, Stage 1, Stage 2).
 - LocalizeScene: MapScene + localization of the scene's queries (CRR, then NPR refinement).
 - EvaluateScene: LocalizeScene + errors, metrics.json and report.html.
-- RemapScenes: MapScene (+ EvaluateScene where a scene has queries) for every scene under the
-  data root: the cron entry.
+- RemapScenes: EvaluateScene (the map, the queries' poses and their errors) for every scene
+  under the data root: the cron entry.
 Every stage task is re-exported so that it can be run or inspected on its own.
 """
 
@@ -21,37 +21,31 @@ from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses, _Queries
 from tasks.nerf import FilterViews, FitNerf, RenderViews
 from tasks.regressor import SelectReferenceViews, TrainStage1, TrainStage2, _RegressorStage
 
-# Every stage task, in DAG order (what bench, inspection and tests iterate over).
+# Every stage task of a scene's evaluation, in DAG order (what bench, inspection and tests
+# iterate over); IngestQueries stands in for the test split where `--queries` is given.
 STAGES = [
-    "IngestScene",
-    "FitNerf",
-    "BuildAnchorIndex",
-    "RenderViews",
-    "FilterViews",
-    "SelectReferenceViews",
-    "TrainStage1",
-    "TrainStage2",
-    "LocalizeQueries",
-    "RefinePoses",
-    "EvaluateScene",
+    task.__name__
+    for task in (
+        IngestScene,
+        FitNerf,
+        BuildAnchorIndex,
+        RenderViews,
+        FilterViews,
+        SelectReferenceViews,
+        TrainStage1,
+        TrainStage2,
+        LocalizeQueries,
+        RefinePoses,
+        EvaluateScene,
+    )
 ]
 MAP_STAGES = STAGES[: STAGES.index("TrainStage2") + 1]  # what MapScene builds
 
 __all__ = [
     "STAGES",
     "MAP_STAGES",
-    "IngestScene",
+    *STAGES,
     "IngestQueries",
-    "FitNerf",
-    "BuildAnchorIndex",
-    "RenderViews",
-    "FilterViews",
-    "SelectReferenceViews",
-    "TrainStage1",
-    "TrainStage2",
-    "LocalizeQueries",
-    "RefinePoses",
-    "EvaluateScene",
     "MapScene",
     "LocalizeScene",
     "RemapScenes",
@@ -90,7 +84,8 @@ class LocalizeScene(_Queries, _SceneWrapper):
 
 
 class RemapScenes(luigi.WrapperTask):
-    """MapScene and EvaluateScene for every scene folder under the data root (cron entry)."""
+    """EvaluateScene, and so the whole map, for every scene folder under the data root (the
+    cron entry)."""
 
     preset = luigi.Parameter(default="")
 

@@ -3,8 +3,9 @@
     python -m pipeline.inspect SCENE [STAGE] [--table NAME] [--rows N]
 
 Without --table: every stage's versions with status (complete, running, failed), headline
-figures, duration, size and (for one STAGE) the parameters. With --table NAME: the schema and
-the first rows of NAME.parquet in the stage's latest version.
+figures, duration, size and (for one STAGE) the parameters. With --table NAME: the schema, the
+first rows of NAME.parquet in the stage's latest version, and whether it keeps its contract
+(exit status 1 where it does not).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+import data_contracts as dc
 from tasks.base import settings
 
 from .artifacts import latest, stages, versions
@@ -70,6 +72,14 @@ def show_table(scene_dir: Path, stage: str, name: str, rows: int, out=sys.stdout
     table = pq.read_table(path)
     print(f"{path}  ({table.num_rows} rows)", file=out)
     print(table.schema, file=out)
+    contract = dc.CONTRACTS.get(name)
+    if contract is not None:
+        try:
+            dc.validate(table, contract, path)
+            print(f"contract '{contract.name}': valid", file=out)
+        except dc.ContractError as e:
+            print(f"contract '{contract.name}' broken: {e}", file=out)
+            return 1
     print(
         table.slice(0, rows).to_pandas().to_string()
         if _has_pandas()

@@ -45,8 +45,14 @@ class BuildAnchorIndex(ArtifactTask):
         train = fs.select("train")
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         cfg = presets.resolve(self.preset_name, "refine", refine.RefineConfig)
-        index = anchors.build_index(model, lambda j: fs.nerf_view(train[j]), fs.R_N33[train],
-                                    fs.centres_N3[train], cfg, log.info)  # fmt: skip
+        index = anchors.build_index(
+            model,
+            lambda j: fs.nerf_view(train[j]),
+            fs.R_N33[train],
+            fs.centres_N3[train],
+            cfg,
+            log.info,
+        )
         write_index(index, [fs.frame_ids[i] for i in train], out_dir)
         kept = sum(int(np.isfinite(a.X_N3).all(1).sum()) for a in index.frames)
         return {
@@ -62,9 +68,15 @@ class BuildAnchorIndex(ArtifactTask):
 def write_index(index: anchors.AnchorIndex, frame_ids: list[str], out_dir: Path) -> None:
     fcols = {k: [] for k in dc.ANCHOR_FRAMES.columns}
     pcols = {k: [] for k in dc.ANCHOR_POINTS.columns}
-    for fid, R, c, a, flags, ok, check in zip(frame_ids, index.R_N33, index.centres_N3,
-                                              index.frames, index.flags, index.trusted,
-                                              index.checks):  # fmt: skip
+    for fid, R, c, a, flags, ok, check in zip(
+        frame_ids,
+        index.R_N33,
+        index.centres_N3,
+        index.frames,
+        index.flags,
+        index.trusted,
+        index.checks,
+    ):
         for k, v in (*zip(dc.QUAT, geo.quat_from_rotation(R)), *zip(dc.CENTRE, c)):
             fcols[k].append(float(v))
         fcols["frame_id"].append(fid)
@@ -103,8 +115,9 @@ def read_index(artifact_dir: Path) -> tuple[anchors.AnchorIndex, list[str]]:
     except (OSError, ValueError) as e:
         raise dc.ContractError(f"{path}: unreadable descriptor array ({e})") from e
     if desc.ndim != 2 or len(desc) != len(pt["frame_id"]):
-        raise dc.ContractError(f"{path}: {desc.shape} descriptors for "
-                               f"{len(pt['frame_id'])} keypoints")  # fmt: skip
+        raise dc.ContractError(
+            f"{path}: {desc.shape} descriptors for {len(pt['frame_id'])} keypoints"
+        )
     matcher = (artifact_dir / "matcher.txt").read_text().strip()
     fid = np.array(pt["frame_id"], dtype=object)
     uv = np.stack([pt["u"], pt["v"]], 1).astype(np.float64)
@@ -115,8 +128,9 @@ def read_index(artifact_dir: Path) -> tuple[anchors.AnchorIndex, list[str]]:
         sel = fid == f
         frames_.append(anchors.Anchor(uv[sel], desc[sel], X[sel]))
         flags_.append(flags[sel])
-    R = np.array([geo.rotation_from_quat([ft[k][i] for k in dc.QUAT])
-                  for i in range(len(ft["frame_id"]))]).reshape(-1, 3, 3)  # fmt: skip
+    R = np.array(
+        [geo.rotation_from_quat([ft[k][i] for k in dc.QUAT]) for i in range(len(ft["frame_id"]))]
+    ).reshape(-1, 3, 3)
     c = np.array([ft[k] for k in dc.CENTRE], dtype=np.float64).T.reshape(-1, 3)
     checks = np.array([ft["check_rot_deg"], ft["check_trans_rel"]], dtype=np.float64).T
     checks = np.nan_to_num(checks.reshape(-1, 2), nan=np.inf)

@@ -64,11 +64,15 @@ def settings() -> dict[str, str]:
         out[key] = os.environ.get(env, str(getattr(cfg, key)))
         source[key] = env if env in os.environ else f"luigi.cfg [nacr] {key}"
     if out["preset"] not in PRESETS:
-        raise ValueError(f"{source['preset']}: unknown preset {out['preset']!r}; known: "
-                         f"{', '.join(sorted(PRESETS))}")  # fmt: skip
+        raise ValueError(
+            f"{source['preset']}: unknown preset {out['preset']!r}; known: "
+            f"{', '.join(sorted(PRESETS))}"
+        )
     if not out["threads"].isdigit():
-        raise ValueError(f"{source['threads']}: {out['threads']!r} is not a thread count (an "
-                         "integer >= 0; 0: every core)")  # fmt: skip
+        raise ValueError(
+            f"{source['threads']}: {out['threads']!r} is not a thread count (an "
+            "integer >= 0; 0: every core)"
+        )
     return out
 
 

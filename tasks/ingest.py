@@ -36,8 +36,11 @@ class IngestScene(ArtifactTask):
         d = self.scene_dir()
         # files whose EXIF orientation ingest ignores key the version too: builds that
         # applied the flag made other pixels from the same files
-        exif = [str(p.relative_to(d)) for p in datasets.source_files(d)
-                if datasets.is_image(p) and datasets.exif_orientation(p) != 1]  # fmt: skip
+        exif = [
+            str(p.relative_to(d))
+            for p in datasets.source_files(d)
+            if datasets.is_image(p) and datasets.exif_orientation(p) != 1
+        ]
         return {"sources": datasets.fingerprint(d), **({"exif_ignored": exif} if exif else {})}
 
     def build(self, out_dir: Path) -> dict:

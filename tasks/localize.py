@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import luigi
 import numpy as np
@@ -36,15 +37,24 @@ def _pose_columns(rows: list[dict]) -> dict:
     return cols
 
 
-def read_poses(path: Path) -> dict[str, tuple]:
-    """frame_id -> (status, R or None, centre or None, row dict)."""
-    t = dc.read_table(path, dc.POSES).to_pylist()
+class Pose(NamedTuple):
+    """One row of a poses table: its status, rotation (world from camera) and centre (None
+    without a pose), and the whole row."""
+
+    status: str
+    R: np.ndarray | None
+    centre: np.ndarray | None
+    row: dict
+
+
+def read_poses(path: Path) -> dict[str, Pose]:
+    """frame_id -> its Pose."""
     out = {}
-    for r in t:
+    for r in dc.read_table(path, dc.POSES).to_pylist():
         ok = r["qw"] is not None
         R = geo.rotation_from_quat([r[k] for k in dc.QUAT]) if ok else None
         c = np.array([r[k] for k in dc.CENTRE]) if ok else None
-        out[r["frame_id"]] = (r["status"], R, c, r)
+        out[r["frame_id"]] = Pose(r["status"], R, c, r)
     return out
 
 
@@ -55,22 +65,24 @@ def evaluate_poses(fs, poses: dict, metric: bool):
     fids = [fs.frame_ids[i] for i in test]
     e = metrics.pose_errors(
         fids,
-        [poses[f][1] for f in fids],
-        [poses[f][2] for f in fids],
+        [poses[f].R for f in fids],
+        [poses[f].centre for f in fids],
         fs.R_N33[test],
         fs.centres_N3[test],
     )
-    secs = float(np.mean([poses[f][3]["seconds"] for f in fids])) if fids else 0.0
+    secs = float(np.mean([poses[f].row["seconds"] for f in fids])) if fids else 0.0
     scale = geo.scene_scale(fs.centres_N3[train])
     summary = metrics.summarise(e, scale, metric, secs)
-    status = [poses[f][0] for f in fids]
+    status = [poses[f].status for f in fids]
     summary["status_counts"] = {s: status.count(s) for s in sorted(set(status))}
     refined = [j for j, s in enumerate(status) if s == "refined"]
     if "kept_unrefined" in status:  # NPR: its medians over the queries it refined, beside
         sub = metrics.PoseErrors(  # those over every query
-            [fids[j] for j in refined], e.rot_deg[refined], e.trans[refined],
+            [fids[j] for j in refined],
+            e.rot_deg[refined],
+            e.trans[refined],
             e.trans_along[refined],
-        )  # fmt: skip
+        )
         summary["refined_only"] = metrics.summarise(sub, scale, metric, secs)
     return e, summary
 
@@ -201,10 +213,11 @@ class RefinePoses(_Queries, _RegressorStage):
         rows = []
         for i in queries:
             fid, (query, K) = qs.frame_ids[i], qs.nerf_view(i)
-            _, R, c, row = crr[fid]
+            est = crr[fid]
+            row = est.row
             base = dict(frame_id=fid, mean_confidence=row["mean_confidence"])
             t0 = time.time()
-            ref, start = refine.refine_query(model, index, query, K, R, c, cfg)
+            ref, start = refine.refine_query(model, index, query, K, est.R, est.centre, cfg)
             no_pose = refine.lost(ref, start)
             start = None if start is None else map_ids[start]
             seconds = time.time() - t0 + row["seconds"]
@@ -234,7 +247,7 @@ class RefinePoses(_Queries, _RegressorStage):
                 )
             )
         dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
-        npr_s = [r["seconds"] - crr[r["frame_id"]][3]["seconds"] for r in rows]
+        npr_s = [r["seconds"] - crr[r["frame_id"]].row["seconds"] for r in rows]
         renders = [r["renders"] for r in rows if "renders" in r]
         return {
             "refined": sum(r["status"] == "refined" for r in rows),
@@ -273,12 +286,12 @@ class EvaluateScene(_RegressorStage):
             e, summary[method] = evaluate_poses(fs, poses, metric)
             errs[method] = e
             tracks[method] = np.array(
-                [poses[f][2] if poses[f][2] is not None else [np.nan] * 3 for f in fids]
+                [poses[f].centre if poses[f].centre is not None else [np.nan] * 3 for f in fids]
             ).reshape(-1, 3)
             for j, f in enumerate(fids):
                 cols["frame_id"].append(f)
                 cols["method"].append(method)
-                cols["status"].append(poses[f][0])
+                cols["status"].append(poses[f].status)
                 for k, v in (
                     ("rot_deg", e.rot_deg[j]),
                     ("trans", e.trans[j]),
@@ -293,9 +306,9 @@ class EvaluateScene(_RegressorStage):
         npr = read_poses(self.upstream_dir("RefinePoses") / "poses.parquet")
         pairs = []
         for i in test[:4]:
-            _, R, c, _ = npr[fs.frame_ids[i]]
-            if R is not None:
-                rgb, _, _ = model.render_image(fs.K_N33[i], R, c, *fs.sizes_N2[i])
+            pose = npr[fs.frame_ids[i]]
+            if pose.R is not None:
+                rgb, _, _ = model.render_image(fs.K_N33[i], pose.R, pose.centre, *fs.sizes_N2[i])
                 pairs.append(
                     (fs.frame_ids[i], fs.image(i), (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
                 )

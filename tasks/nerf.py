@@ -47,9 +47,12 @@ class FitNerf(ArtifactTask):
         # scene content for the normalisation: SIFT points triangulated from the known poses
         # and for sparse depth supervision
         cmap = classical.build_map(
-            views.images, np.stack(views.K), fs.R_N33[train], fs.centres_N3[train],
+            views.images,
+            np.stack(views.K),
+            fs.R_N33[train],
+            fs.centres_N3[train],
             classical.ClassicalConfig(),
-        )  # fmt: skip
+        )
         content = cmap.points_N3
         cfg = self.config()
         centre, scale, kind = nerf.normalisation(fs.centres_N3[train], cfg, content)

@@ -32,7 +32,7 @@ SPHERE_NERF = nerf.NerfConfig(
 
 def _cast(K, R, c, w, h):
     """Nearest sphere hit per pixel: depth along the unit ray (inf: background), colours."""
-    o, d = nerf.pixel_rays(K, R, c, w, h)
+    o, d = geo.pixel_rays(K, R, c, w, h)
     best = np.full(len(d), np.inf)
     col = np.tile(BACKGROUND, (len(d), 1))
     for centre, r, colour in SPHERES:

@@ -7,6 +7,7 @@ import luigi
 import numpy as np
 import pytest
 from conftest import shared_scene
+from room import AnalyticRenderer
 
 import pipeline
 from nacr_core import anchors, datasets, demo, matching, presets, refine
@@ -23,9 +24,10 @@ def room_index(**config):
     cfg = demo.DemoConfig(width=W, height=H)
     K = demo.intrinsics(cfg)
     mapping = demo.trajectory(np.random.default_rng(3), 24, phase=0.0, radius=0.6, height=1.3)
-    renderer = demo.AnalyticRenderer(cfg.seed)
-    imgs = [(renderer.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8)
-            for R, c in mapping]  # fmt: skip
+    renderer = AnalyticRenderer(cfg.seed)
+    imgs = [
+        (renderer.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8) for R, c in mapping
+    ]
     rc = presets.resolve("cpu", "refine", refine.RefineConfig, **config)
     R_N33, c_N3 = np.array([R for R, _ in mapping]), np.array([c for _, c in mapping])
     index = anchors.build_index(renderer, lambda j: (imgs[j], K), R_N33, c_N3, rc)
@@ -188,7 +190,6 @@ def test_retrieval_runs_only_where_the_nearest_anchors_are_weak():
     assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.5
     turned = CountingRetrieval(index)
     R1 = geo.rotation_from_axis_angle(np.deg2rad(180) * np.array([0.0, 0.0, 1.0])) @ R
-    ref, _ = refine.refine_query(renderer, turned, query, K, R1, np.array([-c[0], -c[1], c[2]]),
-                                 rc)  # fmt: skip
+    ref, _ = refine.refine_query(renderer, turned, query, K, R1, np.array([-c[0], -c[1], c[2]]), rc)
     assert turned.calls == 1 and ref.refined, ref.note
     assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.5

@@ -85,12 +85,26 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
 
     # backbones and seeds side by side: one row each, with recalls, CRR time and memory
     xfeat = json.dumps({"backbone": "xfeat", "trainable_blocks": 1})
-    rows = fit.main([*common, "--train", '{"steps": 4}', "--seed", "0", "--seed", "1",
-                     "--regressor", "{}", "--regressor", xfeat])  # fmt: skip
+    rows = fit.main(
+        [
+            *common,
+            "--train",
+            '{"steps": 4}',
+            "--seed",
+            "0",
+            "--seed",
+            "1",
+            "--regressor",
+            "{}",
+            "--regressor",
+            xfeat,
+        ]
+    )
     assert [r["variant"] for r in rows] == [
         f"stage1 {json.dumps({**reg, 'steps': 4}, sort_keys=True)} seed {seed}"
-        for reg in ({}, json.loads(xfeat)) for seed in (0, 1)
-    ]  # fmt: skip
+        for reg in ({}, json.loads(xfeat))
+        for seed in (0, 1)
+    ]
     assert len({r["mapping_patch_dir_err_deg"] for r in rows}) == 4
     for r in rows:
         assert 0 <= r["query_recall_2pct_2deg"] <= r["query_recall_5pct_5deg"] <= 1

@@ -479,8 +479,9 @@ def _ingest(scene: str):
 
     t = IngestScene(scene=scene)
     assert luigi.build([t], local_scheduler=True, log_level="WARNING")
-    fs = datasets.frame_set(dc.read_table(t.artifact_dir / "frames.parquet", dc.FRAMES),
-                            t.artifact_dir)  # fmt: skip
+    fs = datasets.frame_set(
+        dc.read_table(t.artifact_dir / "frames.parquet", dc.FRAMES), t.artifact_dir
+    )
     return dc.read_manifest(t.artifact_dir / "manifest.json")["figures"], fs
 
 
@@ -503,8 +504,9 @@ def test_grey_16_bit_and_rgba_images_follow_the_documented_rule(tmp_path):
     rng = np.random.default_rng(0)
     grey = rng.integers(0, 256, (H, W), dtype=np.uint8)
     cv2.imwrite(str(tmp_path / "grey.png"), grey)
-    np.testing.assert_array_equal(datasets.read_source_rgb(tmp_path / "grey.png"),
-                                  np.repeat(grey[..., None], 3, 2))  # fmt: skip
+    np.testing.assert_array_equal(
+        datasets.read_source_rgb(tmp_path / "grey.png"), np.repeat(grey[..., None], 3, 2)
+    )
     deep = rng.integers(0, 65536, (H, W, 3), dtype=np.uint16)
     deep[0, 0] = [0, 257 * 128, 65535]
     cv2.imwrite(str(tmp_path / "deep.png"), deep)
@@ -539,8 +541,9 @@ def test_exif_orientation_is_ignored_and_reported(roots):
     assert figures["exif_orientation_ignored"] == ["train/f001.color"]
     i = fs.frame_ids.index("train/f001.color")
     assert fs.image(i).shape == (48, 64, 3)  # landscape as stored (tiny: 64 px), not turned
-    want = cv2.cvtColor(cv2.imread(str(jpg), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION),
-                        cv2.COLOR_BGR2RGB)  # fmt: skip
+    want = cv2.cvtColor(
+        cv2.imread(str(jpg), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION), cv2.COLOR_BGR2RGB
+    )
     frame = next(f for f in datasets.load_scene(d).frames if f.frame_id == "train/f001.color")
     np.testing.assert_array_equal(datasets.load_image(frame), want)
 
@@ -549,13 +552,19 @@ def test_exif_orientation_is_ignored_and_reported(roots):
     "layout,edit,message",
     [
         ("transforms", lambda m: m["frames"][1].pop("file_path"), "frame 1 has no file_path"),
-        ("transforms", lambda m: m["frames"][2].pop("transform_matrix"),
-         "frame 2 has no transform_matrix"),
-        ("transforms", lambda m: m["frames"][0].update(transform_matrix=[["a"] * 4] * 4),
-         "frame 0 transform_matrix is not numeric"),
+        (
+            "transforms",
+            lambda m: m["frames"][2].pop("transform_matrix"),
+            "frame 2 has no transform_matrix",
+        ),
+        (
+            "transforms",
+            lambda m: m["frames"][0].update(transform_matrix=[["a"] * 4] * 4),
+            "frame 0 transform_matrix is not numeric",
+        ),
         ("middlebury", None, r"line 3 \(f001.png\): a field is not a number"),
     ],
-)  # fmt: skip
+)
 def test_malformed_fields_name_the_file_and_the_field(roots, layout, edit, message):
     from tasks.ingest import IngestScene
 

@@ -210,7 +210,7 @@ def test_ray_sampler_matches_every_pixels_ray():
     o, d, rgb, ids = views.sampler().rays(np.arange(12 * 16 + 15 * 21))
     for k, (lo, hi) in enumerate([(0, 192), (192, 192 + 315)]):
         h, w = imgs[k].shape[:2]
-        ow, dw = nerf.pixel_rays(Ks[k], Rs[k], cs[k], w, h)
+        ow, dw = geo.pixel_rays(Ks[k], Rs[k], cs[k], w, h)
         np.testing.assert_allclose(o[lo:hi].numpy(), ow, atol=1e-6)
         np.testing.assert_allclose(d[lo:hi].numpy(), dw, atol=1e-6)
         np.testing.assert_array_equal(rgb[lo:hi].numpy(), imgs[k].reshape(-1, 3) / np.float32(255))

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import imageio.v3 as imageio
 import luigi
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 import pipeline
 from nacr_core import demo
@@ -187,6 +189,19 @@ def test_inspect_finished_and_half_finished(roots):
     buf = io.StringIO()
     assert inspection.show_table(art / "demo", "IngestScene", "frames", 3, out=buf) == 0
     assert "frame_id: string" in buf.getvalue() and "train/seq1-frame-000000" in buf.getvalue()
+    assert "contract 'frames': valid" in buf.getvalue()
+    # a table edited by hand so that it breaks its contract is reported as broken
+    ver = art / "demo" / "IngestScene" / "latest"
+    t = pq.read_table(ver / "frames.parquet")
+    pq.write_table(
+        t.set_column(
+            t.schema.get_field_index("split"), "split", pa.array(["nowhere"] * t.num_rows)
+        ),
+        ver / "frames.parquet",
+    )
+    buf = io.StringIO()
+    assert inspection.show_table(art / "demo", "IngestScene", "frames", 3, out=buf) == 1
+    assert "contract 'frames' broken" in buf.getvalue() and "'nowhere'" in buf.getvalue()
 
 
 def _free_port() -> int:

@@ -125,11 +125,11 @@ def check_new_query_folder(roots):
     for k in ("width", "height", "fx", "fy", "cx", "cy"):
         assert ingested.column(k).to_pylist() == scene.column(k).take(test).to_pylist(), k
     old = read_poses(split.artifact_dir / "poses.parquet")
-    assert all(got[f][0] == old[f"test/{f}"][0] for f in got)
+    assert all(got[f].status == old[f"test/{f}"].status for f in got)
     npr = pipeline.RefinePoses(scene="demo", queries=str(folder))
     refined = read_poses(npr.artifact_dir / "poses.parquet")
     assert sorted(refined) == sorted(got)
-    assert {r[0] for r in refined.values()} <= {"refined", "kept_unrefined", "failed"}
+    assert {r.status for r in refined.values()} <= {"refined", "kept_unrefined", "failed"}
 
 
 def test_ablation_switch_rekeys_training_only(roots):
@@ -242,10 +242,14 @@ def test_metrics_separate_npr_queries_kept_unrefined():
     off = {"f2": 0.01, "f3": 0.02, "f4": 0.3, "f5": None}  # f4 kept unrefined, f5 failed
     status = {"f2": "refined", "f3": "refined", "f4": "kept_unrefined", "f5": "failed"}
     poses = {
-        f: (status[f], None if d is None else np.eye(3),
-            None if d is None else c[int(f[1])] + [d, 0, 0], {"seconds": 1.0})
+        f: (
+            status[f],
+            None if d is None else np.eye(3),
+            None if d is None else c[int(f[1])] + [d, 0, 0],
+            {"seconds": 1.0},
+        )
         for f, d in off.items()
-    }  # fmt: skip
+    }
     _, m = evaluate_poses(fs, poses, metric=True)
     assert m["status_counts"] == {"failed": 1, "kept_unrefined": 1, "refined": 2}
     assert m["queries"] == 4  # every query's median counts the failed one as infinitely off

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from room import AnalyticRenderer
 
 from nacr_core import anchors, demo, localize, matching, refine
 from nacr_core import geometry as geo
@@ -13,7 +14,7 @@ def test_npr_pulls_a_perturbed_pose_back():
     K = demo.intrinsics(cfg)
     rng = np.random.default_rng(0)
     traj = demo.trajectory(rng, 6, phase=0.2, radius=0.6, height=1.3)
-    renderer = demo.AnalyticRenderer(cfg.seed)
+    renderer = AnalyticRenderer(cfg.seed)
     scale = 1.0  # the demo cameras lie about 1 m from their centroid
     for R, c in traj[:3]:
         query, _, _ = renderer.render_image(K, R, c, cfg.width, cfg.height)
@@ -33,7 +34,7 @@ def test_npr_keeps_the_pose_when_nothing_matches():
     K = demo.intrinsics(cfg)
     flat = np.full((72, 96, 3), 128, np.uint8)  # a textureless query: no SIFT matches
     R, c = np.eye(3), np.array([0.0, 0.0, 1.2])
-    out = refine.refine(demo.AnalyticRenderer(), flat, K, R, c, refine.RefineConfig())
+    out = refine.refine(AnalyticRenderer(), flat, K, R, c, refine.RefineConfig())
     assert not out.refined and "matches" in out.note
     assert np.array_equal(out.R_world_from_cam_33, R) and np.array_equal(out.centre_3, c)
 
@@ -76,7 +77,7 @@ def test_localize_recovers_the_pose_from_known_rays():
         assert loc.inliers > 0.6 * len(model.uv)
 
 
-class WrongDepth(demo.AnalyticRenderer):
+class WrongDepth(AnalyticRenderer):
     """The demo room with every depth 15% too long: geometry a NeRF could get wrong."""
 
     def render_image(self, *args, **kwargs):
@@ -84,7 +85,7 @@ class WrongDepth(demo.AnalyticRenderer):
         return rgb, depth * 1.15, acc
 
 
-class FlatColour(demo.AnalyticRenderer):
+class FlatColour(AnalyticRenderer):
     """Exact depth, uninformative colour: a NeRF whose renders do not look like the scene."""
 
     def render_image(self, *args, **kwargs):
@@ -100,7 +101,7 @@ def anchor_scene(renderer_cls, **config):
     rng = np.random.default_rng(3)
     mapping = demo.trajectory(rng, 24, phase=0.0, radius=0.6, height=1.3)
     renderer = renderer_cls(cfg.seed)
-    exact = demo.AnalyticRenderer(cfg.seed)
+    exact = AnalyticRenderer(cfg.seed)
     imgs = [
         (exact.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
         for R, c in mapping
@@ -115,7 +116,7 @@ def anchor_scene(renderer_cls, **config):
     return cfg, K, renderer, bank, mapping
 
 
-class Recording(demo.AnalyticRenderer):
+class Recording(AnalyticRenderer):
     """The exact room, recording the camera centre of every whole-image render."""
 
     def __init__(self, seed):
@@ -155,7 +156,7 @@ def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
 
 
 def test_retrieved_anchors_recover_a_pose_turned_around():
-    cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
+    cfg, K, renderer, bank, mapping = anchor_scene(AnalyticRenderer)
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
     query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
     # a CRR pose on the far side of the room, looking back: its nearest frames see other walls
@@ -185,7 +186,7 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
 
 
 def test_a_query_without_an_estimate_is_refined_from_retrieval():
-    cfg, K, renderer, bank, mapping = anchor_scene(demo.AnalyticRenderer)
+    cfg, K, renderer, bank, mapping = anchor_scene(AnalyticRenderer)
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[9]
     query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
     ref, start = refine.refine_query(renderer, bank, query, K, None, None, refine.RefineConfig())
@@ -203,7 +204,7 @@ def test_anchor_pose_is_taken_on_geometry_when_renders_do_not_resemble_the_query
     renders cannot tell poses apart (a photometric test would keep the estimate)."""
     cfg, K, flat, bank, mapping = anchor_scene(FlatColour)
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[5]
-    query = (demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0] * 255).round()
+    query = (AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0] * 255).round()
     query = query.astype(np.uint8)
     R0 = R @ geo.rotation_from_axis_angle(np.deg2rad(3) * np.array([0.6, 0.8, 0.0]))
     c0 = c + np.array([0.03, -0.04, 0.0])
@@ -233,7 +234,7 @@ def test_the_anchors_matches_are_solved_in_one_pnp(seed):
         frames.append(anchors.Anchor(uv, desc, X))
         uv_q.append(uv + rng.normal(0, 0.5, uv.shape))
         desc_q.append(desc)
-    feats = np.concatenate(uv_q), np.concatenate(desc_q)
+    feats = matching.Features(np.concatenate(uv_q), np.concatenate(desc_q))
     cfg = refine.RefineConfig(iterations=0, max_error_px=1.0)
     single = []
     for a in frames:
@@ -242,8 +243,16 @@ def test_the_anchors_matches_are_solved_in_one_pnp(seed):
         single.append(np.inf if R is None else geo.rotation_error_deg(R, np.eye(3)))
     R0 = geo.rotation_from_axis_angle(np.deg2rad(3) * np.array([0.6, 0.8, 0.0]))
     query = np.zeros((144, 192, 3), np.uint8)  # only the anchors' matches count here
-    out = refine.refine(FlatColour(0), query, K, R0, np.array([0.03, -0.04, 0.0]), cfg,
-                        anchors=frames, query_feats=feats)  # fmt: skip
+    out = refine.refine(
+        FlatColour(0),
+        query,
+        K,
+        R0,
+        np.array([0.03, -0.04, 0.0]),
+        cfg,
+        anchors=frames,
+        query_feats=feats,
+    )
     assert out.refined and out.inliers > max(len(a.X_N3) for a in frames)
     err = geo.rotation_error_deg(out.R_world_from_cam_33, np.eye(3))
     assert err < 0.6 and err < min(single)
@@ -272,7 +281,7 @@ def test_anchor_self_check_rejects_wrong_depth():
     near = anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 2)
     assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks[near])
     # the same frames with the exact depth pass
-    assert anchor_scene(demo.AnalyticRenderer)[3].trusted[near].all()
+    assert anchor_scene(AnalyticRenderer)[3].trusted[near].all()
 
 
 def test_verifying_matches_keep_points_a_known_view_confirms():
@@ -332,12 +341,15 @@ def test_depth_along_rays_recovers_the_true_depth_from_matches_at_known_poses():
     matches = [seen(np.arange(0, 8), *poses[0]), seen(np.arange(5, 12), *poses[1])]
     t = anchors.depth_along_rays(o, rays, t_true * 1.03, matches, views[:2], 0.01)
     np.testing.assert_allclose(t, t_true, rtol=1e-9)
-    only_rotated = [(np.array([], int), np.zeros((0, 2))), (np.array([], int), np.zeros((0, 2))),
-                    seen(np.arange(12), *poses[2])]  # fmt: skip
+    only_rotated = [
+        (np.array([], int), np.zeros((0, 2))),
+        (np.array([], int), np.zeros((0, 2))),
+        seen(np.arange(12), *poses[2]),
+    ]
     assert np.isnan(anchors.depth_along_rays(o, rays, t_true, only_rotated, views, 1.0)).all()
 
 
-class LowerHalfOff(demo.AnalyticRenderer):
+class LowerHalfOff(AnalyticRenderer):
     """The demo room with the depth of the image's lower half 5% too long."""
 
     def render_image(self, *args, **kwargs):
@@ -351,7 +363,7 @@ def test_anchor_verification_drops_the_keypoints_with_wrong_depth():
     """An anchor whose NeRF depth is 5% off on half the image still passes its self-check;
     verified by its neighbours at 0.5 px, it keeps only keypoints of the right half, each
     lifted exactly as with the true depth."""
-    exact = anchor_scene(demo.AnalyticRenderer)[3].frames[3]
+    exact = anchor_scene(AnalyticRenderer)[3].frames[3]
     bank = anchor_scene(LowerHalfOff)[3]
     plain = bank.frames[3]
     lower = plain.uv_N2[:, 1] > 72
@@ -362,7 +374,7 @@ def test_anchor_verification_drops_the_keypoints_with_wrong_depth():
     np.testing.assert_allclose(a.X_N3[kept], exact.X_N3[kept], atol=1e-9)
 
 
-class DepthLong(demo.AnalyticRenderer):
+class DepthLong(AnalyticRenderer):
     """The demo room with every depth 1.5% too long (by a few tenths of a pixel in the
     neighbouring frames: the verification keeps such points)."""
 
@@ -375,7 +387,7 @@ def test_triangulated_anchor_points_leave_the_nerf_depth_error_behind():
     """Verified keypoints of an anchor whose depth is 1.5% long, moved along their rays to
     the depth their matches in the verifying frames give, lie several times closer to the
     true surface; the same keypoints are kept, each still on its ray."""
-    exact = anchor_scene(demo.AnalyticRenderer)[3].frames[3]
+    exact = anchor_scene(AnalyticRenderer)[3].frames[3]
     nerf = anchor_scene(DepthLong, anchor_verify_px=0.5)[3].frames[3]
     cfg, K, _, bank, mapping = anchor_scene(DepthLong, anchor_verify_px=0.5, anchor_triangulate=0.1)
     tri = bank.frames[3]
@@ -410,7 +422,7 @@ def test_lower_sift_contrast_threshold_finds_more_keypoints_on_a_faint_image():
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
     R, c = demo.trajectory(np.random.default_rng(2), 4, phase=0.0, radius=0.6, height=1.3)[0]
-    rgb = demo.AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0]
+    rgb = AnalyticRenderer(cfg.seed).render_image(K, R, c, 192, 144)[0]
     faint = ((0.3 + 0.4 * rgb) * 255).round().astype(np.uint8)  # 40% of the contrast
     default, low = matching.features(faint, 0.04)[0], matching.features(faint, 0.02)[0]
     assert len(low) > 1.5 * len(default) > 10
@@ -425,7 +437,7 @@ def test_depth_at_keypoint_blocks_lifts_as_the_whole_depth_map():
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
     R, c = demo.trajectory(np.random.default_rng(5), 8, phase=0.1, radius=0.6, height=1.3)[2]
-    renderer = demo.AnalyticRenderer(cfg.seed)
+    renderer = AnalyticRenderer(cfg.seed)
     rgb, depth, acc = renderer.render_image(K, R, c, 192, 144)
     uv = matching.features((rgb * 255).round().astype(np.uint8))[0]
     mask = anchors.keypoint_mask(uv, 192, 144)

@@ -43,7 +43,7 @@ def test_depth_loss_moves_the_termination_to_the_known_depth():
 
 def _plane_image(K, R, c, w, h, texture):
     """A camera's view of the textured plane z = 0, texture pixel = 100 * (x, y) + 200."""
-    o, d = nerf.pixel_rays(K, R, c, w, h)
+    o, d = geo.pixel_rays(K, R, c, w, h)
     s = -o[:, 2] / d[:, 2]
     X = o + s[:, None] * d
     mx = (100 * X[:, 0] + 200).reshape(h, w).astype(np.float32)

@@ -119,9 +119,13 @@ def test_cached_frozen_blocks_give_identical_training(tmp_path):
         with torch.no_grad():
             feats = model.features(x, model.frozen_state(x) if cache else None)[0]
         tc = training.TrainConfig(
-            steps=3, real_per_step=2, synthetic_per_step=0, patches_per_step=16,
-            log_every=1, colour_jitter=0.0,
-        )  # fmt: skip
+            steps=3,
+            real_per_step=2,
+            synthetic_per_step=0,
+            patches_per_step=16,
+            log_every=1,
+            colour_jitter=0.0,
+        )
         rows = training.train(model, real, None, tc, progress=lambda _: None, cache_frozen=cache)
         return feats, [r["value"] for r in rows if r["metric"] == "loss"]
 
