@@ -9,6 +9,8 @@ from spheres import SPHERE_NERF, sphere_depth
 
 from nacr_core import geometry as geo
 from nacr_core import nerf
+from nacr_core.nerf import encoding as nerf_encoding
+from nacr_core.nerf import model as nerf_model
 
 
 def test_fit_beats_constant_colour_on_held_out_views(sphere_nerf):
@@ -127,7 +129,7 @@ def test_table_gradient_bincount_and_index_add_agree():
         for m in range(300):
             expect[idx[k, m]] += w[k, m] * grad[:, m]
     for bincount in (True, False):
-        got = nerf._table_grad(idx, w, grad, 50, bincount)
+        got = nerf_encoding._table_grad(idx, w, grad, 50, bincount)
         assert got.dtype == torch.float64 and torch.allclose(got, expect, atol=1e-12)
 
 
@@ -138,7 +140,7 @@ def test_field_colour_is_the_mlp_of_features_direction_and_appearance():
     d = torch.nn.functional.normalize(torch.randn(4, 3, dtype=torch.float64), dim=-1)
     app = torch.randn(4, model.config.appearance_dim, dtype=torch.float64)
     density, rgb = model.field(x, d, app)
-    h = model.density_mlp(model.enc(nerf._to_unit_cube(x.reshape(-1, 3)))).reshape(4, 5, -1)
+    h = model.density_mlp(model.enc(nerf_model._to_unit_cube(x.reshape(-1, 3)))).reshape(4, 5, -1)
     inputs = torch.cat(  # every sample's input, the per-ray terms repeated
         [h[..., 1:], nerf.sh_encoding(d)[:, None].expand(4, 5, 16), app[:, None].expand(4, 5, -1)],
         -1,

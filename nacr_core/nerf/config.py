@@ -1,0 +1,74 @@
+"""The NeRF's settings."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+log = logging.getLogger("nacr")
+
+
+@dataclass(frozen=True)
+class NerfConfig:
+    levels: int = 8
+    """Hash-grid levels of the radiance field."""
+    features_per_level: int = 2
+    """Features stored per hash-table entry."""
+    log2_table_size: int = 14
+    """log2 of the entries per level's hash table."""
+    base_resolution: int = 16
+    """Coarsest grid resolution (cells per unit of the contracted [0, 1] cube)."""
+    max_resolution: int = 512
+    """Finest grid resolution."""
+    hidden: int = 64
+    """Width of the density and colour MLPs."""
+    geo_features: int = 15
+    """Geometry features passed from the density MLP to the colour MLP."""
+    appearance_dim: int = 16
+    """Per-image appearance embedding size."""
+    proposal_levels: int = 4
+    """Hash-grid levels of each proposal network."""
+    proposal_log2_table_size: int = 12
+    """log2 table size of each proposal network."""
+    proposal_max_resolution: tuple[int, int] = (128, 256)
+    """Finest resolution of the two proposal networks."""
+    proposal_samples: tuple[int, int] = (32, 16)
+    """Samples per ray for the first and the second proposal network."""
+    nerf_samples: int = 24
+    """Samples per ray for the radiance field."""
+    near: float = 0.05
+    """Near plane in normalised scene units."""
+    far: float = 200.0
+    """Far plane in normalised scene units (contraction makes far space finite)."""
+    camera_radius: float = 0.5
+    """Normalisation of scene-centric captures: camera centres are scaled to lie within this
+    radius of their centroid."""
+    object_camera_radius: float = 1.5
+    """Normalisation of object-centric captures (see `normalisation`): the cameras' radius
+    about the content's centre (0 turns the object-centric case off)."""
+    steps: int = 2000
+    """Optimisation steps."""
+    rays_per_batch: int = 1024
+    """Rays per step."""
+    lr: float = 1e-2
+    """Adam learning rate (decayed exponentially to lr / 10 over the run)."""
+    interlevel_weight: float = 1.0
+    """Weight of the proposal interlevel loss."""
+    distortion_weight: float = 0.002
+    """Weight of the distortion loss."""
+    chunk: int = 4096
+    """Rays per chunk when rendering images (bounds memory)."""
+    log_every: int = 100
+    """Steps between progress lines / log rows."""
+    eval_rays: int = 4096
+    """Held-out rays rendered for the PSNR figure in the log."""
+    depth_weight: float = 0.1
+    """Weight of the sparse depth loss (`depth_loss`) on rays through keypoints triangulated
+    from the mapping images at their known poses (0: off)."""
+    depth_rays: int = 256
+    """Sparse-depth rays per step."""
+    depth_min_angle_deg: float = 2.0
+    """Triangulated points seen with less baseline than this do not supervise depth."""
+
+
+# ----------------------------------------------------------------------------- hash grid
