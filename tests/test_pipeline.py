@@ -228,7 +228,7 @@ def test_metrics_separate_npr_queries_kept_unrefined():
     from types import SimpleNamespace
 
     from nacr_core import geometry as geo
-    from tasks.localize import evaluate_poses
+    from tasks.localize import Pose, evaluate_poses
 
     n = 6  # frames 0-1 map, 2-5 are queries
     c = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 1, 1.0]])
@@ -242,7 +242,7 @@ def test_metrics_separate_npr_queries_kept_unrefined():
     off = {"f2": 0.01, "f3": 0.02, "f4": 0.3, "f5": None}  # f4 kept unrefined, f5 failed
     status = {"f2": "refined", "f3": "refined", "f4": "kept_unrefined", "f5": "failed"}
     poses = {
-        f: (
+        f: Pose(
             status[f],
             None if d is None else np.eye(3),
             None if d is None else c[int(f[1])] + [d, 0, 0],
