@@ -73,7 +73,7 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
         Rs.append(None if none else ref.R_world_from_cam_33)
         cs.append(None if none else ref.centre_3)
         if ref is not None:
-            steps.append(ref.steps)
+            steps.append({**ref.steps, "inliers": ref.inliers})
     secs = (time.time() - t0) / max(len(test), 1)
     fids = [fs.frame_ids[i] for i in test]
     err = metrics.pose_errors(fids, Rs, cs, fs.R_N33[test], fs.centres_N3[test])
@@ -82,6 +82,7 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
         k: float(np.mean([s[k] for s in steps])) if steps else None
         for k in (*refine.STEPS, "renders")
     }
+    inliers = float(np.median([s["inliers"] for s in steps])) if steps else None
     return {
         "bench": "npr",
         "scene": scene,
@@ -93,6 +94,7 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
         "index_s": index_s,
         "index_mb": index_mb,
         "seconds_per_query": secs,
+        "median_inliers": inliers,
         **{f"{k}_s" if k != "renders" else k: v for k, v in mean.items()},
     }
 
@@ -115,6 +117,7 @@ def main(argv=None) -> list[dict]:
         "seconds_per_query",
         *(f"{s}_s" for s in refine.STEPS),
         "renders",
+        "median_inliers",
         "index_s",
     ]
     print("\n" + table(rows, keys))

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
-from .matching import extract, match, reprojects_within, solve
+from .matching import Features, extract, match, reprojects_within, solve
 
 INDEX_FIELDS = (
     "matcher",
@@ -25,6 +25,7 @@ INDEX_FIELDS = (
     "sift_contrast",
     "xfeat_top_k",
     "min_cossim",
+    "min_match_conf",
     "min_inliers",
     "max_error_px",
     "min_accumulation",
@@ -82,7 +83,7 @@ def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
 def anchor_correspondences(query_feats, anchor: Anchor, config):
     """2D-3D matches of the query (its keypoints and descriptors) to an anchor's lifted
     keypoints by the config's matcher: (query uv (M, 2), world points (M, 3), matches)."""
-    pairs = match(query_feats.desc, anchor.desc_ND, config)
+    pairs = match(query_feats, Features(anchor.uv_N2, anchor.desc_ND), config)
     X = anchor.X_N3[pairs[:, 1]]
     keep = np.isfinite(X).all(1)
     return query_feats.uv[pairs[keep, 0]], X[keep], len(pairs)
@@ -95,7 +96,7 @@ def verifying_matches(uv_N2, desc_ND, X_N3, views, config, max_px: float) -> lis
     world point (NaN) never does."""
     out = []
     for v_uv, v_desc, K, R, c in views:
-        pairs = match(desc_ND, v_desc, config)
+        pairs = match(Features(uv_N2, desc_ND), Features(v_uv, v_desc), config)
         pairs = pairs[np.isfinite(X_N3[pairs[:, 0]]).all(1)]
         hit = reprojects_within(v_uv[pairs[:, 1]], X_N3[pairs[:, 0]], K, R, c, max_px)
         out.append((pairs[hit, 0], v_uv[pairs[hit, 1]]))
@@ -171,7 +172,12 @@ class AnchorIndex:
         """The `config.retrieval` frames with the most matches to the query's keypoints."""
         if config.retrieval <= 0:
             return []
-        votes = np.array([len(match(query_feats.desc, a.desc_ND, config)) for a in self.frames])
+        votes = np.array(
+            [
+                len(match(query_feats, Features(a.uv_N2, a.desc_ND), config, votes=True))
+                for a in self.frames
+            ]
+        )
         return [int(j) for j in np.argsort(-votes, kind="stable")[: config.retrieval]]
 
 

@@ -1,8 +1,9 @@
-"""NPR refinement: render RGB + depth with the scene NeRF at the estimate, match the query to
-the render (SIFT + ratio test), lift the render's keypoints to 3D with the rendered depth, and
-solve PnP with pycolmap's LO-RANSAC + refinement; iterate while the pose renders closer to the
-query. The first round also matches the query to the mapping frames of the anchor index
-(`anchors`) nearest the estimate and those retrieval finds."""
+"""NPR refinement. First the query is matched to the anchor index's mapping frames nearest its
+estimate (and, where their pose is weak, to those retrieval finds), whose keypoints the NeRF's
+depth lifted to 3D, and one PnP (pycolmap's LO-RANSAC + refinement) solves all their matches.
+Then, where the config asks for rounds, render RGB + depth at the pose, match the query to the
+render, lift the render's keypoints with the rendered depth, and PnP again, while the pose
+renders closer to the query."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 from .anchors import Anchor, AnchorIndex, anchor_correspondences, lift
 from .matching import extract, match, solve, support
 
-MATCHERS = ("sift", "xfeat")
+MATCHERS = ("sift", "xfeat", "xfeat-lighterglue")
 
 
 @dataclass(frozen=True)
@@ -26,12 +27,16 @@ class RefineConfig:
     """Render-match-PnP rounds at most (`cpu`: 0, the anchors alone)
     (docs/EXPERIMENTS.md: Anchor index and render rounds)."""
     matcher: str = "sift"
-    """Keypoints and matching of NPR and its anchor index: `sift` (SIFT, Lowe's ratio test)
-    or `xfeat` (XFeat's pretrained keypoints, mutual nearest neighbours)."""
+    """Keypoints and matching of NPR and its anchor index: `sift` (SIFT, Lowe's ratio test),
+    `xfeat` (XFeat's pretrained keypoints, mutual nearest neighbours) or `xfeat-lighterglue`
+    (XFeat's keypoints matched by LighterGlue)
+    (docs/EXPERIMENTS.md: Anchor index and render rounds)."""
     xfeat_top_k: int = 2048
     """`xfeat`: keypoints kept per image, strongest first."""
     min_cossim: float = 0.82
     """`xfeat`: cosine similarity a mutual nearest neighbour must exceed (XFeat's default)."""
+    min_match_conf: float = 0.1
+    """`xfeat-lighterglue`: LighterGlue's match confidence to keep a match (its default)."""
     ratio: float = 0.8
     """Lowe ratio-test threshold."""
     sift_contrast: float = 0.02
@@ -55,7 +60,7 @@ class RefineConfig:
     `cpu`: 6)
     (docs/EXPERIMENTS.md: NPR anchors)."""
     retrieval: int = 2
-    """Mapping frames with the most SIFT matches to the query, matched as anchors too (0:
+    """Mapping frames with the most matches to the query, matched as anchors too (0:
     off): they hold where the estimate is too far off for its nearest frames to see what the
     query sees (a CRR pose turned around)."""
     retrieve_below: int = 1_000_000
@@ -142,9 +147,9 @@ def correspondences(query_feats, src_rgb, src_depth, src_acc, src_K_33, src_R, s
     depth (a render at the estimate): the matches whose source keypoint is lifted to 3D.
     Returns (query uv (M, 2), world points (M, 3), matches, note)."""
     none = np.zeros((0, 2)), np.zeros((0, 3))
-    s_all, s_desc = extract(src_rgb, config)
-    pairs = match(query_feats.desc, s_desc, config)
-    q_uv, s_uv = query_feats.uv[pairs[:, 0]], s_all[pairs[:, 1]]
+    src = extract(src_rgb, config)
+    pairs = match(query_feats, src, config)
+    q_uv, s_uv = query_feats.uv[pairs[:, 0]], src.uv[pairs[:, 1]]
     n = len(q_uv)
     if n < config.min_inliers:
         return *none, n, f"{n} matches (< {config.min_inliers})"

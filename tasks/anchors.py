@@ -66,34 +66,28 @@ class BuildAnchorIndex(ArtifactTask):
 
 
 def write_index(index: anchors.AnchorIndex, frame_ids: list[str], out_dir: Path) -> None:
+    """The index as anchor_frames.parquet, anchor_points.parquet (frame by frame, in the
+    order of `frame_ids`), descriptors.npy (row i: point row i's) and matcher.txt."""
     fcols = {k: [] for k in dc.ANCHOR_FRAMES.columns}
     pcols = {k: [] for k in dc.ANCHOR_POINTS.columns}
-    for fid, R, c, a, flags, ok, check in zip(
-        frame_ids,
-        index.R_N33,
-        index.centres_N3,
-        index.frames,
-        index.flags,
-        index.trusted,
-        index.checks,
-    ):
-        for k, v in (*zip(dc.QUAT, geo.quat_from_rotation(R)), *zip(dc.CENTRE, c)):
+    for j, fid in enumerate(frame_ids):
+        a, q = index.frames[j], geo.quat_from_rotation(index.R_N33[j])
+        for k, v in (*zip(dc.QUAT, q), *zip(dc.CENTRE, index.centres_N3[j])):
             fcols[k].append(float(v))
         fcols["frame_id"].append(fid)
-        fcols["trusted"].append(bool(ok))
-        for k, v in zip(("check_rot_deg", "check_trans_rel"), check):
+        fcols["trusted"].append(bool(index.trusted[j]))
+        for k, v in zip(("check_rot_deg", "check_trans_rel"), index.checks[j]):
             fcols[k].append(float(v) if np.isfinite(v) else None)
         pcols["frame_id"] += [fid] * len(a.uv_N2)
         for k, col in (("u", a.uv_N2[:, 0]), ("v", a.uv_N2[:, 1]), *zip("xyz", a.X_N3.T)):
             pcols[k].append(col)
-        for k, col in zip(("depth_ok", "verified", "triangulated"), flags.T):
+        for k, col in zip(("depth_ok", "verified", "triangulated"), index.flags[j].T):
             pcols[k] += col.tolist()
     for k in ("u", "v", "x", "y", "z"):
         pcols[k] = np.concatenate(pcols[k]) if pcols[k] else np.zeros(0)
     dc.write_table(fcols, dc.ANCHOR_FRAMES, out_dir / "anchor_frames.parquet")
     dc.write_table(pcols, dc.ANCHOR_POINTS, out_dir / "anchor_points.parquet")
-    desc = [a.desc_ND for a in index.frames]
-    np.save(out_dir / "descriptors.npy", _descriptor_array(desc))
+    np.save(out_dir / "descriptors.npy", _descriptor_array([a.desc_ND for a in index.frames]))
     (out_dir / "matcher.txt").write_text(index.matcher + "\n")
 
 
@@ -123,9 +117,13 @@ def read_index(artifact_dir: Path) -> tuple[anchors.AnchorIndex, list[str]]:
     uv = np.stack([pt["u"], pt["v"]], 1).astype(np.float64)
     X = np.array([pt[k] for k in "xyz"], dtype=np.float64).T.reshape(-1, 3)  # None -> NaN
     flags = np.stack([pt[k] for k in ("depth_ok", "verified", "triangulated")], 1).astype(bool)
+    rows = {}  # frame id -> its rows (written frame by frame)
+    if len(fid):
+        edges = np.flatnonzero(np.r_[True, fid[1:] != fid[:-1], True])
+        rows = {fid[s]: slice(s, e) for s, e in zip(edges[:-1], edges[1:])}
     frames_, flags_ = [], []
     for f in ft["frame_id"]:
-        sel = fid == f
+        sel = rows.get(f, slice(0, 0))
         frames_.append(anchors.Anchor(uv[sel], desc[sel], X[sel]))
         flags_.append(flags[sel])
     R = np.array(

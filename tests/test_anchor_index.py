@@ -144,17 +144,17 @@ def epipolar_px(K_33, frame_a, frame_b, uv_a, uv_b):
     )
 
 
-def test_both_matchers_match_real_frames_along_their_epipolar_lines():
-    """SIFT and XFeat matches between neighbouring fox frames (known poses, 384 px): most lie
-    within 1 px of the epipolar line the poses give; XFeat's keypoints sit on whole pixels,
-    so its matches are the less precise."""
+def test_every_matcher_matches_real_frames_along_their_epipolar_lines():
+    """Every matcher's matches between neighbouring fox frames (known poses, 384 px): most
+    lie within 1 px of the epipolar line the poses give; XFeat's keypoints sit on whole
+    pixels, so its matches (mutual nearest neighbours or LighterGlue) are the less precise."""
     frames_ = datasets.load_scene(shared_scene("fox")).frames[:2]
     (a_img, K), (b_img, _) = (datasets.working_image(f, 384) for f in frames_)
     med = {}
     for matcher in refine.MATCHERS:
         rc = refine.RefineConfig(matcher=matcher)
         (ua, da), (ub, db) = matching.extract(a_img, rc), matching.extract(b_img, rc)
-        p = matching.match(da, db, rc)
+        p = matching.match(matching.Features(ua, da), matching.Features(ub, db), rc)
         e = epipolar_px(K, *frames_, ua[p[:, 0]], ub[p[:, 1]])
         assert len(p) > 200 and np.mean(e < 1.0) > 0.5, (matcher, len(p), np.median(e))
         med[matcher] = np.median(e)

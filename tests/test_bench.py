@@ -60,6 +60,11 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     assert base["median_rot_deg"] == scene["npr_median_rot_deg"]
     assert base["median_trans_rel"] == scene["npr_median_trans_rel"]
     assert json.loads(bare["variant"]) == {"anchors": 0, "retrieval": 0}
+    # its cost split: the steps add up to no more than the query's seconds; the index's
+    # build time and size come from the BuildAnchorIndex artifact
+    steps = sum(base[f"{s}_s"] for s in ("features", "matching", "pnp", "render"))
+    assert 0 < steps <= base["seconds_per_query"] and base["median_inliers"] >= 0
+    assert base["index_s"] > 0 and base["index_mb"] > 0
 
     # bench.fit: Stage 1 alone with the preset's settings and TrainStage1's own seed trains
     # the map's Stage 1 again, so its figures are those of TrainStage1's regressor
