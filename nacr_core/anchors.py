@@ -48,6 +48,10 @@ class Anchor:
     desc_ND: np.ndarray
     X_N3: np.ndarray
 
+    @property
+    def features(self) -> Features:
+        return Features(self.uv_N2, self.desc_ND)
+
 
 def lift(uv_N2, depth, acc, K_33, R_wfc_33, centre_3, config):
     """World points of a view's keypoints from its depth map: (kept mask (N,), points (M, 3)).
@@ -83,7 +87,7 @@ def keypoint_mask(uv_N2, width: int, height: int) -> np.ndarray:
 def anchor_correspondences(query_feats, anchor: Anchor, config):
     """2D-3D matches of the query (its keypoints and descriptors) to an anchor's lifted
     keypoints by the config's matcher: (query uv (M, 2), world points (M, 3), matches)."""
-    pairs = match(query_feats, Features(anchor.uv_N2, anchor.desc_ND), config)
+    pairs = match(query_feats, anchor.features, config)
     X = anchor.X_N3[pairs[:, 1]]
     keep = np.isfinite(X).all(1)
     return query_feats.uv[pairs[keep, 0]], X[keep], len(pairs)
@@ -173,10 +177,7 @@ class AnchorIndex:
         if config.retrieval <= 0:
             return []
         votes = np.array(
-            [
-                len(match(query_feats, Features(a.uv_N2, a.desc_ND), config, votes=True))
-                for a in self.frames
-            ]
+            [len(match(query_feats, a.features, config, votes=True)) for a in self.frames]
         )
         return [int(j) for j in np.argsort(-votes, kind="stable")[: config.retrieval]]
 
