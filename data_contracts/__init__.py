@@ -116,10 +116,12 @@ POSES = Contract(
             pa.field("mean_confidence", pa.float64(), nullable=True),
             pa.field("seconds", pa.float64(), nullable=False),
             pa.field("note", pa.string(), nullable=True),
-            # NPR's seconds in its steps (features, matching, PnP, whole-image renders) and
-            # how many renders it made; null for CRR's poses.
+            # NPR's seconds in its steps (features, matching, PnP, whole-image renders), how
+            # many renders it made and how many anchors' matches its PnP solved; null for
+            # CRR's poses.
             *_f64(*(f"seconds_{s}" for s in NPR_STEPS), nullable=True),
             pa.field("renders", pa.int32(), nullable=True),
+            pa.field("anchors", pa.int32(), nullable=True),
         ]
     ),
     unit_norm=(QUAT,),

@@ -108,6 +108,8 @@ class Refinement:
     note: str | None = None
     steps: dict = field(default_factory=dict)
     """Seconds spent per step (`STEPS`) and the number of whole-image renders (`renders`)."""
+    anchors: int = 0
+    """Anchors whose own PnP solved, and whose matches the joint PnP used."""
 
 
 STEPS = ("features", "matching", "pnp", "render")
@@ -262,7 +264,8 @@ def refine(
         R, c, inliers, score, refined = Rn, cn, inl, s, True
         rgb, depth, acc = out
     note = None if refined else note
-    return Refinement(R, c, refined, inliers, n_matches, time.time() - t0, note, clock.steps())
+    seconds = time.time() - t0
+    return Refinement(R, c, refined, inliers, n_matches, seconds, note, clock.steps(), len(solved))
 
 
 def lost(ref: Refinement | None, start: int | None) -> bool:

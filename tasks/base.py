@@ -13,12 +13,15 @@ import contextlib
 import dataclasses
 import datetime as dt
 import fcntl
+import functools
 import hashlib
 import json
 import logging
 import os
+import platform
 import shutil
 import socket
+import subprocess
 import threading
 import time
 import uuid
@@ -274,6 +277,8 @@ class ArtifactTask(luigi.Task):
                 "duration_s": float(time.time() - t0),
                 "peak_rss_mb": peak.peak_mb,
                 "host": socket.gethostname(),
+                "machine": machine(self.torch_device),
+                "commit": source_commit(),
                 "packages": _package_versions(),
                 "figures": _jsonable(figures),
                 "files": {
@@ -413,6 +418,47 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+@functools.cache
+def machine(device: str = "cpu") -> str:
+    """The CPU's model and core count (and the GPU's name when `device` is CUDA), as the
+    results tables name a machine."""
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    out = f"{cpu}, {os.cpu_count()} cores"
+    if device.startswith("cuda") and torch.cuda.is_available():
+        out += f", {torch.cuda.get_device_name(torch.device(device))}"
+    return out
+
+
+@functools.cache
+def source_commit() -> str:
+    """The commit of the checkout this code runs from (suffixed "+changes" where tracked
+    files differ from it), or "unknown" outside a git checkout."""
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
 
 
 def _package_versions() -> dict:

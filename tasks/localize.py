@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import time
 from pathlib import Path
@@ -12,10 +13,12 @@ import numpy as np
 
 import data_contracts as dc
 from data_contracts import read_manifest
-from nacr_core import datasets, localize, metrics, nerf, presets, refine, regressor
+from nacr_core import datasets, localize, metrics, nerf, presets, refine, regressor, report
 from nacr_core import geometry as geo
 
+from . import report as tasks_report
 from .anchors import BuildAnchorIndex, read_index
+from .base import machine, source_commit
 from .common import frames, seed_of
 from .ingest import IngestQueries, IngestScene
 from .nerf import FitNerf
@@ -120,7 +123,7 @@ class _Queries:
 class LocalizeQueries(_Queries, _RegressorStage):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
-    CODE_VERSION = 2
+    CODE_VERSION = 3
     STAGE = "stage2"
     resources = {}
 
@@ -187,7 +190,7 @@ class RefinePoses(_Queries, _RegressorStage):
     """NPR: PnP on the query's matches to the anchor index's frames near its CRR pose (and
     retrieval's), then the render-match-PnP rounds the preset asks for."""
 
-    CODE_VERSION = 13
+    CODE_VERSION = 14
     STAGE = "stage2"
     resources = {}
 
@@ -223,7 +226,7 @@ class RefinePoses(_Queries, _RegressorStage):
             seconds = time.time() - t0 + row["seconds"]
             steps = {f"seconds_{s}": ref.steps[s] for s in dc.NPR_STEPS} if ref else {}
             if ref:
-                steps["renders"] = ref.steps["renders"]
+                steps.update(renders=ref.steps["renders"], anchors=ref.anchors)
             if no_pose:
                 note = f"no CRR pose to refine ({row['note']})"
                 if ref is not None:
@@ -260,7 +263,7 @@ class RefinePoses(_Queries, _RegressorStage):
 class EvaluateScene(_RegressorStage):
     """Errors of CRR and CRR + NPR against the ground truth, metrics.json and report.html."""
 
-    CODE_VERSION = 3
+    CODE_VERSION = 4
     STAGE = "stage2"
     resources = {}
 
@@ -272,6 +275,27 @@ class EvaluateScene(_RegressorStage):
             "RefinePoses": self.clone(RefinePoses),
         }
 
+    def write_views(self, out_dir: Path, fs, test, npr_rot_deg) -> None:
+        """The best, median and worst queries by NPR's rotation error: each query image
+        beside the NeRF's renders at its CRR and its CRR + NPR pose, at the query's size."""
+        model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
+        picks = tasks_report.ranked_views(dict(zip((fs.frame_ids[i] for i in test), npr_rot_deg)))
+        poses = {
+            m: read_poses(self.upstream_dir(s) / "poses.parquet")
+            for m, s in (("CRR", "LocalizeQueries"), ("CRR + NPR", "RefinePoses"))
+        }
+        images = {}
+        for _, fid in picks:
+            i = fs.frame_ids.index(fid)
+            images[fid] = {"query": fs.image(i)}
+            for name, p in poses.items():
+                if p[fid].R is not None:
+                    rgb, _, _ = model.render_image(
+                        fs.K_N33[i], p[fid].R, p[fid].centre, *fs.sizes_N2[i]
+                    )
+                    images[fid][name] = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        tasks_report.write_views(out_dir, picks, images)
+
     def build(self, out_dir: Path) -> dict:
         ing_dir = self.upstream_dir("IngestScene")
         fs = frames(ing_dir)
@@ -279,15 +303,12 @@ class EvaluateScene(_RegressorStage):
         scale = geo.scene_scale(fs.centres_N3[train])
         metric = bool(read_manifest(ing_dir / "manifest.json")["figures"].get("metric"))
         fids = [fs.frame_ids[i] for i in test]
-        errs, summary, tracks = {}, {}, {"ground truth": fs.centres_N3[test]}
+        errs, summary = {}, {}
         cols = {k: [] for k in dc.ERRORS.columns}
         for method, stage in (("crr", "LocalizeQueries"), ("npr", "RefinePoses")):
             poses = read_poses(self.upstream_dir(stage) / "poses.parquet")
             e, summary[method] = evaluate_poses(fs, poses, metric)
             errs[method] = e
-            tracks[method] = np.array(
-                [poses[f].centre if poses[f].centre is not None else [np.nan] * 3 for f in fids]
-            ).reshape(-1, 3)
             for j, f in enumerate(fids):
                 cols["frame_id"].append(f)
                 cols["method"].append(method)
@@ -302,48 +323,18 @@ class EvaluateScene(_RegressorStage):
         dc.write_table(cols, dc.ERRORS, out_dir / "errors.parquet")
         summary["scene_scale"] = scale
         (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
-        model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
-        npr = read_poses(self.upstream_dir("RefinePoses") / "poses.parquet")
-        pairs = []
-        for i in test[:4]:
-            pose = npr[fs.frame_ids[i]]
-            if pose.R is not None:
-                rgb, _, _ = model.render_image(fs.K_N33[i], pose.R, pose.centre, *fs.sizes_N2[i])
-                pairs.append(
-                    (fs.frame_ids[i], fs.image(i), (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
-                )
-        stages = []
-        for name, task in self._all_upstream().items():
-            m = read_manifest(task.artifact_dir / "manifest.json")
-            stages.append(
-                {
-                    "stage": name,
-                    "version": m["version"],
-                    "duration_s": m["duration_s"],
-                    "figures": m["figures"],
-                }
-            )
-        metrics.write_report(
-            out_dir / "report.html",
-            self.scene,
-            {m: {k: v for k, v in summary[m].items() if k != "refined_only"} for m in errs},
-            errs,
-            tracks,
-            fs.centres_N3[train],
-            pairs,
-            stages,
-        )
+        self.write_views(out_dir, fs, test, errs["npr"].rot_deg)
+        upstream = {k: t.version() for k, t in self.upstream().items()}
+        meta = {
+            "date": dt.datetime.now(dt.UTC).date().isoformat(),
+            "commit": source_commit(),
+            "preset": self.preset_name,
+            "machine": machine(self.torch_device),
+        }
+        run = tasks_report.collect(out_dir, self.version(), self.stage_dir.parent, upstream, meta)
+        report.write(out_dir / "report.html", run)
         return {
             f"{m}_{k}": summary[m][k]
             for m in ("crr", "npr")
             for k in ("median_rot_deg", "median_trans", "median_trans_rel")
         }
-
-    def _all_upstream(self) -> dict:
-        seen, todo = {}, list(self.upstream().values())
-        while todo:
-            t = todo.pop()
-            if t.get_task_family() not in seen:
-                seen[t.get_task_family()] = t
-                todo += list(t.upstream().values())
-        return dict(sorted(seen.items()))

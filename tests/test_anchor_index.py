@@ -95,6 +95,8 @@ def test_npr_from_the_index_recovers_a_pose_far_off():
     assert rc.iterations == 0
     ref0, _ = refine.refine_query(renderer, index, query, K, R0, c0, rc)
     assert ref0.refined and ref0.steps["renders"] == 0 and ref0.steps["render"] == 0
+    # the joint PnP used the matches of at least one and at most every anchor it was given
+    assert 1 <= ref0.anchors <= rc.anchors + rc.retrieval
     assert geo.rotation_error_deg(ref0.R_world_from_cam_33, R) < 0.5
 
 

@@ -102,6 +102,7 @@ def test_failed_pose_rows_may_be_null_but_not_nan_in_required(tmp_path):
         "note": ["too few rays"],
         **{f"seconds_{s}": [None] for s in dc.NPR_STEPS},
         "renders": [None],
+        "anchors": [None],
     }
     dc.write_table(cols, dc.POSES, tmp_path / "poses.parquet")
     cols["seconds"] = [np.nan]

@@ -1,4 +1,4 @@
-"""Metrics against a hand computation, and the report."""
+"""Metrics against a hand computation."""
 
 import numpy as np
 
@@ -39,31 +39,3 @@ def test_translation_along_the_viewing_axis_follows_the_true_camera():
     e = metrics.pose_errors(["a", "b", "c"], [R_gt] * 3, c_est, [R_gt] * 3, [c_gt] * 3)
     assert np.allclose(e.trans, [0.5, 0.5, np.hypot(0.2, 0.1)])
     assert np.allclose(e.trans_along, [0.0, 0.5, 0.2])
-
-
-def test_report_is_written_and_names_every_query(tmp_path):
-    ids = [f"query-{i}" for i in range(5)]
-    e = metrics.PoseErrors(ids, np.arange(5.0), np.arange(5.0) / 10)
-    m = metrics.summarise(e, 1.0, False, 0.1)
-    rgb = np.zeros((8, 8, 3), np.uint8)
-    path = tmp_path / "report.html"
-    metrics.write_report(
-        path,
-        "demo",
-        {"crr": m, "npr": m},
-        {"crr": e, "npr": e},
-        {"ground truth": np.zeros((5, 3)), "crr": np.ones((5, 3))},
-        np.random.default_rng(0).normal(size=(10, 3)),
-        [("query-0", rgb, rgb)],
-        [
-            {
-                "stage": "FitNerf",
-                "version": "abc",
-                "duration_s": 1.0,
-                "figures": {"heldout_psnr": 21.0},
-            }
-        ],
-    )
-    text = path.read_text()
-    assert all(q in text for q in ids)
-    assert "heldout_psnr" in text and "<svg" in text and "data:image/png;base64" in text
