@@ -34,7 +34,7 @@ import luigi
 import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
-from nacr_core import anchors, demo, localize, metrics, presets, regressor, training
+from nacr_core import demo, localize, metrics, presets, regressor, training
 from nacr_core import geometry as geo
 from tasks.base import PeakMemory
 
@@ -74,7 +74,7 @@ def nearest_pose_summary(fs, train, test, scale: float) -> dict:
     retrieval would reach. A regressor no better than this only recognises mapping views."""
     near = [
         train[
-            anchors.nearest_frames(
+            geo.nearest_poses(
                 fs.R_N33[i], fs.centres_N3[i], fs.R_N33[train], fs.centres_N3[train], scale, 1
             )[0]
         ]

@@ -127,7 +127,7 @@ def run_ablation(scene: str, preset: str, out: Path, params: dict) -> dict:
 def run_classical(scene: str, preset: str, out: Path) -> dict:
     """The classical peer on the same ingested images (at the NeRF resolution, as NPR sees
     them) and split."""
-    from nacr_core import classical, metrics
+    from nacr_core import classical, metrics, presets
     from nacr_core import geometry as geo
     from tasks.common import frames
     from tasks.nerf import training_views
@@ -135,7 +135,7 @@ def run_classical(scene: str, preset: str, out: Path) -> dict:
     art = out / "artifacts" / scene / "IngestScene" / "latest"
     fs = frames(art)
     train, test = fs.select("train"), fs.select("test")
-    cfg = classical.ClassicalConfig()
+    cfg = presets.resolve(preset, "classical", classical.ClassicalConfig)
     t0 = time.time()
     views = training_views(fs, train)
     cmap = classical.build_map(

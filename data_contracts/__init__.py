@@ -146,7 +146,7 @@ REFERENCES = Contract(
     pa.schema(
         [
             pa.field("frame_id", pa.string(), nullable=False),
-            pa.field("cluster", pa.int32(), nullable=False),
+            pa.field("members", pa.int32(), nullable=False),  # mapping poses in its cluster
             *_POSE,
         ]
     ),

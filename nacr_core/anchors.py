@@ -137,14 +137,6 @@ def depth_along_rays(origin_3, rays_N3, t0_N, matches, views, max_rel: float):
     return t
 
 
-def nearest_frames(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
-    """Indices of the k mapping poses nearest the estimate: centre distance over the scene
-    scale plus the angle between viewing directions in radians."""
-    dist = np.linalg.norm(centres_N3 - centre_3, axis=1) / max(scale, 1e-9)
-    cosang = np.clip(R_N33[:, :, 2] @ R_wfc_33[:, 2], -1, 1)
-    return np.argsort(dist + np.arccos(cosang))[:k]
-
-
 @dataclass
 class AnchorIndex:
     """Every mapping frame as an anchor (`frames[j]`, frame j's pose R_N33[j], centres_N3[j]),
@@ -168,7 +160,7 @@ class AnchorIndex:
     def near(self, R_wfc_33, centre_3, count: int, retrieved=()) -> list[Anchor]:
         """The trusted anchors among the `count` frames nearest the estimate and the frames
         `retrieved` (indices from `retrieve`), nearest first, each once."""
-        idx = nearest_frames(R_wfc_33, centre_3, self.R_N33, self.centres_N3, self.scale, count)
+        idx = geo.nearest_poses(R_wfc_33, centre_3, self.R_N33, self.centres_N3, self.scale, count)
         idx = dict.fromkeys(int(j) for j in [*idx, *retrieved])
         return [self.frames[j] for j in idx if self.trusted[j]]
 
@@ -185,7 +177,7 @@ class AnchorIndex:
 def _self_check(j, feats, R_N33, centres_N3, scale, anchor: Anchor, cameras, config):
     """(rotation error deg, translation error over scale) of the pose that frame j's lifted
     keypoints give its nearest other frame, against that frame's known pose."""
-    k = int(nearest_frames(R_N33[j], centres_N3[j], R_N33, centres_N3, scale, 2)[1])
+    k = int(geo.nearest_poses(R_N33[j], centres_N3[j], R_N33, centres_N3, scale, 2)[1])
     q_uv, q_X, _ = anchor_correspondences(feats[k], anchor, config)
     R, c, _, _ = solve(q_uv, q_X, *cameras[k], config)
     if R is None:
@@ -205,7 +197,7 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, scale, config):
     verified, moved = lifted.copy(), np.zeros(len(uv), bool)
     if config.anchor_verify_px > 0:
         count = 1 + max(1, config.anchor_verify_frames)  # the nearest is the frame itself
-        near = nearest_frames(R, c, R_N33, centres_N3, scale, count)[1:]
+        near = geo.nearest_poses(R, c, R_N33, centres_N3, scale, count)[1:]
         views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in near]
         hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
         verified = confirmed(len(uv), hits)

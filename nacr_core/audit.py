@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import geometry as geo
-from .anchors import nearest_frames
 from .matching import features, ratio_pairs
 
 
@@ -104,7 +103,7 @@ def audit_orientation(images, K_N33, R_N33, centres_N3, config: AuditConfig) -> 
     done, pairs = set(), 0
     k = min(config.neighbours + 1, n)
     for a in range(n):
-        for b in map(int, nearest_frames(R_N33[a], centres_N3[a], R_N33, centres_N3, scale, k)):
+        for b in map(int, geo.nearest_poses(R_N33[a], centres_N3[a], R_N33, centres_N3, scale, k)):
             if b == a or (min(a, b), max(a, b)) in done:
                 continue
             done.add((min(a, b), max(a, b)))

@@ -329,6 +329,16 @@ def translation_error(c_est_3: np.ndarray, c_gt_3: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(c_est_3) - np.asarray(c_gt_3)))
 
 
+def nearest_poses(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -> np.ndarray:
+    """Indices of the k poses of (R_N33, centres_N3) nearest a pose: centre distance over the
+    scene scale plus the angle between viewing directions in radians. The one "nearest
+    frames" rule of NPR's anchors, the index's neighbours, the orientation audit and the
+    novel views' placement."""
+    dist = np.linalg.norm(centres_N3 - centre_3, axis=1) / max(scale, 1e-9)
+    cosang = np.clip(R_N33[:, :, 2] @ R_wfc_33[:, 2], -1, 1)
+    return np.argsort(dist + np.arccos(cosang))[:k]
+
+
 def scene_scale(centres_N3: np.ndarray) -> float:
     """Median distance of camera centres from their centroid (the scale for relative errors)."""
     c = np.asarray(centres_N3, dtype=np.float64)

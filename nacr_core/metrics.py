@@ -66,3 +66,44 @@ def summarise(err: PoseErrors, scale: float, metric: bool, seconds_per_query: fl
             }
         )
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
+
+
+def evaluate(fids, statuses, R_est, c_est, seconds, R_gt, c_gt, scale: float, metric: bool):
+    """One method's poses (None where a query failed) against the truth: the per-query
+    errors and their summary (`summarise`), with each status's count and, where some queries
+    were kept unrefined (NPR), the summary over the refined ones alone (`refined_only`)."""
+    e = pose_errors(fids, R_est, c_est, R_gt, c_gt)
+    summary = summarise(e, scale, metric, float(np.mean(seconds)) if len(fids) else 0.0)
+    statuses = list(statuses)
+    summary["status_counts"] = {s: statuses.count(s) for s in sorted(set(statuses))}
+    if "kept_unrefined" in statuses:
+        refined = [j for j, s in enumerate(statuses) if s == "refined"]
+        sub = PoseErrors(
+            [fids[j] for j in refined],
+            e.rot_deg[refined],
+            e.trans[refined],
+            e.trans_along[refined],
+        )
+        summary["refined_only"] = summarise(sub, scale, metric, summary["seconds_per_query"])
+    return e, summary
+
+
+def error_columns(errors: dict[str, PoseErrors], statuses: dict[str, list], scale: float):
+    """The errors table's columns: a row per query and method, None where it failed."""
+    cols = {
+        k: []
+        for k in ("frame_id", "method", "status", "rot_deg", "trans", "trans_rel", "trans_along")
+    }
+    for method, e in errors.items():
+        for j, f in enumerate(e.frame_ids):
+            cols["frame_id"].append(f)
+            cols["method"].append(method)
+            cols["status"].append(statuses[method][j])
+            for k, v in (
+                ("rot_deg", e.rot_deg[j]),
+                ("trans", e.trans[j]),
+                ("trans_rel", e.trans[j] / scale),
+                ("trans_along", e.trans_along[j]),
+            ):
+                cols[k].append(float(v) if np.isfinite(v) else None)
+    return cols

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -85,13 +86,11 @@ def sample_between(rng: np.random.Generator, R_N33, centres_N3, config: NovelVie
     """(source index, R_world_from_cam, centre) of one pose between neighbouring mapping
     poses (NovelViewConfig.placement `between`)."""
     i = int(rng.integers(len(R_N33)))
-    angle = np.array([geo.rotation_error_deg(R, R_N33[i]) for R in R_N33])
-    dist = np.linalg.norm(centres_N3 - centres_N3[i], axis=1) / max(
-        geo.scene_scale(centres_N3), 1e-9
+    k = max(1, min(config.neighbours, len(R_N33) - 1))
+    near = geo.nearest_poses(
+        R_N33[i], centres_N3[i], R_N33, centres_N3, geo.scene_scale(centres_N3), k + 1
     )
-    dist = dist + angle / 45.0
-    dist[i] = np.inf
-    j = int(rng.choice(np.argsort(dist)[: max(1, min(config.neighbours, len(R_N33) - 1))]))
+    j = int(rng.choice(near[near != i][:k]))
     t = rng.uniform(0, 1)
     R = R_N33[i] @ geo.rotation_from_axis_angle(
         geo.axis_angle_from_rotation(R_N33[i].T @ R_N33[j]) * t
@@ -111,6 +110,18 @@ def sample_appearance(
     return embeddings_NA[i] + lam * (embeddings_NA[j] - embeddings_NA[i])
 
 
+class View(NamedTuple):
+    """A rendered novel view: the mapping frame it comes from (`source`), its intrinsics,
+    pose (world from camera, centre), appearance code and image (RGB uint8)."""
+
+    source: int
+    K: np.ndarray
+    R: np.ndarray
+    centre: np.ndarray
+    code: np.ndarray
+    rgb: np.ndarray
+
+
 def render_candidates(
     model,
     K_N33,
@@ -121,7 +132,7 @@ def render_candidates(
     config: NovelViewConfig,
     rng: np.random.Generator,
 ):
-    """Yield (source index, K, R, centre, appearance code, rgb uint8) for `count` new views."""
+    """Yield a `View` for each of `count` new views."""
     if config.placement not in ("perturbed", "between"):
         raise ValueError(
             f"novel view placement {config.placement!r}: expected 'perturbed' or 'between'"
@@ -138,7 +149,7 @@ def render_candidates(
         rgb, _, _ = model.render_image(
             K_N33[i], R, c, w, h, torch.as_tensor(code, dtype=torch.float32)
         )
-        yield i, K_N33[i], R, c, code, (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        yield View(i, K_N33[i], R, c, code, (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8))
 
 
 def effective_threshold(config: QualityConfig, real_scores: list[float]) -> float:

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from data_contracts import NPR_STEPS
+
 from .anchors import Anchor, AnchorIndex, anchor_correspondences, lift
 from .matching import extract, match, solve, support
 
@@ -112,7 +114,7 @@ class Refinement:
     """Anchors whose own PnP solved, and whose matches the joint PnP used."""
 
 
-STEPS = ("features", "matching", "pnp", "render")
+STEPS = NPR_STEPS  # the poses table's seconds_<step> columns
 
 
 class _Clock:

@@ -576,7 +576,7 @@ def select_references(
     R_N33: np.ndarray, centres_N3: np.ndarray, k: int, seed: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """k-means over mapping poses (normalised position + viewing direction); returns the index
-    of the frame nearest each centroid and its cluster id."""
+    of the frame nearest each centroid and how many poses that centroid's cluster holds."""
     c = (centres_N3 - centres_N3.mean(0)) / max(geo.scene_scale(centres_N3), 1e-9)
     x = np.concatenate([c, R_N33[:, :, 2]], 1)
     rng = np.random.default_rng(seed)
@@ -597,4 +597,5 @@ def select_references(
     for j in range(k):
         order = np.argsort(((x - cent[j]) ** 2).sum(1))
         picks.append(next(i for i in order if i not in picks))
-    return np.array(picks), np.arange(k)
+    lab = ((x[:, None] - cent[None]) ** 2).sum(-1).argmin(1)
+    return np.array(picks), np.bincount(lab, minlength=k)

@@ -18,6 +18,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -215,6 +216,95 @@ def make_model(
     return model
 
 
+class Batch(NamedTuple):
+    """One step's images (un-jittered, (B, 3, H, W)), their cameras, real (1) or rendered
+    (0) labels, and the frozen blocks' cached output where there is a cache."""
+
+    images: torch.Tensor
+    K: torch.Tensor
+    R: torch.Tensor
+    c: torch.Tensor
+    labels: list[float]
+    cached: tuple | None
+
+
+def draw_batch(sets, tens, cache, rng, device) -> Batch:
+    """Each set's `n` images for a step, drawn without replacement. `sets`: (images, n,
+    label) triples; `tens`/`cache`: each set's image tensors and frozen-block outputs."""
+    imgs, Ks, Rs, cs, labels, states = [], [], [], [], [], []
+    for s, n, label in sets:
+        for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
+            imgs.append(tens[id(s)][i])
+            if cache is not None:
+                states.append(cache[id(s)][i])
+            Ks.append(s.K[i])
+            Rs.append(s.R[i])
+            cs.append(s.centres[i])
+            labels.append(label)
+
+    def t(x):
+        return torch.as_tensor(np.array(x), dtype=torch.float32, device=device)
+
+    cached = tuple(torch.cat(p) for p in zip(*states)) if cache is not None else None
+    return Batch(torch.stack(imgs).to(device), t(Ks), t(Rs), t(cs), labels, cached)
+
+
+def objective(model, batch: Batch, config: TrainConfig, step: int, rng, nerf, mixed: bool):
+    """One step's loss and its terms: beta L_RC on a draw of patches, gamma times the
+    adversarial loss where real and rendered images are `mixed`, mu L_R through the frozen
+    NeRF, and the mean ray direction error (deg) of the drawn patches."""
+    clean, K, R, c = batch.images, batch.K, batch.R, batch.c
+    device = clean.device
+    trainable = None  # (B, N) patches that may be drawn; None: all
+    if config.turn > 0 and batch.cached is None and step <= config.turn_until * config.steps:
+        turn = config.turn * min(1.0, 2 * step / config.steps)
+        clean, R, trainable = turn_views(clean, K, R, turn, model.config.patch, rng)
+    images = clean
+    if config.colour_jitter > 0 and batch.cached is None:
+        images = jitter_colours(images, config.colour_jitter, rng)
+    x, early, uv = model.features(images, batch.cached)
+    B, N, C = x.shape
+    d_gt, m_gt = gt_rays(model, K, R, c, uv)
+    # (drawing from arange(B * N) gives the same patches as drawing from B * N)
+    pool = np.arange(B * N) if trainable is None else np.flatnonzero(trainable.cpu().numpy())
+    pick = torch.as_tensor(
+        rng.choice(pool, size=min(config.patches_per_step, len(pool)), replace=False),
+        device=device,
+    )
+    b_idx, n_idx = pick // N, pick % N
+    d, m, cd, cm = model.decode(x.reshape(B * N, C)[pick])
+    l_rc = ray_confidence_loss(d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha)
+    loss = config.beta * l_rc
+    terms = {"loss_rc": float(l_rc.detach())}
+    if config.gamma > 0 and mixed:
+        y = torch.as_tensor(batch.labels, dtype=torch.float32, device=device)[b_idx]
+        l_adv = (torch.sigmoid(model.adversarial_logits(early, pick)) - y).abs().mean()
+        loss = loss + config.gamma * l_adv
+        terms["loss_adv"] = float(l_adv.detach())
+    if config.mu > 0:
+        k = min(config.render_patches, len(pick))
+        # the photometric target is the un-jittered image (the NeRF renders true colours)
+        l_r = rendering_loss(
+            nerf,
+            model,
+            d[:k],
+            m[:k],
+            R[b_idx[:k]],
+            c[b_idx[:k]],
+            K[b_idx[:k]],
+            clean * 0.25 + 0.45,
+            b_idx[:k],
+            uv[n_idx[:k]],
+            config.render_rays,
+        ).mean()
+        loss = loss + config.mu * l_r
+        terms["loss_r"] = float(l_r.detach())
+    with torch.no_grad():
+        cos = (d * d_gt[b_idx, n_idx]).sum(-1).clamp(-1, 1)
+        terms["dir_err_deg"] = float(torch.rad2deg(torch.acos(cos)).mean())
+    return loss, terms
+
+
 def train(
     model: RayRegressor,
     real: TrainingImages,
@@ -267,77 +357,14 @@ def train(
         rows, acc, start = saved["rows"], saved["acc"], saved["step"] + 1
         (progress or log.info)(f"resuming training from step {saved['step']} ({checkpoint})")
     for step in range(start, config.steps + 1):
-        imgs, Ks, Rs, cs, labels, states = [], [], [], [], [], []
-        for s, n, label in sets:
-            for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
-                imgs.append(tens[id(s)][i])
-                if cache is not None:
-                    states.append(cache[id(s)][i])
-                Ks.append(s.K[i])
-                Rs.append(s.R[i])
-                cs.append(s.centres[i])
-                labels.append(label)
-        clean = torch.stack(imgs).to(device)
-        K = torch.as_tensor(np.array(Ks), dtype=torch.float32, device=device)
-        R = torch.as_tensor(np.array(Rs), dtype=torch.float32, device=device)
-        c = torch.as_tensor(np.array(cs), dtype=torch.float32, device=device)
-        trainable = None  # (B, N) patches that may be drawn; None: all
-        if config.turn > 0 and cache is None and step <= config.turn_until * config.steps:
-            turn = config.turn * min(1.0, 2 * step / config.steps)
-            clean, R, trainable = turn_views(clean, K, R, turn, model.config.patch, rng)
-        batch = clean
-        if config.colour_jitter > 0 and cache is None:
-            batch = jitter_colours(batch, config.colour_jitter, rng)
-        cached = tuple(torch.cat(p) for p in zip(*states)) if cache is not None else None
-        x, early, uv = model.features(batch, cached)
-        B, N, C = x.shape
-        d_gt, m_gt = gt_rays(model, K, R, c, uv)
-        # (drawing from arange(B * N) gives the same patches as drawing from B * N)
-        pool = np.arange(B * N) if trainable is None else np.flatnonzero(trainable.cpu().numpy())
-        pick = torch.as_tensor(
-            rng.choice(pool, size=min(config.patches_per_step, len(pool)), replace=False),
-            device=device,
-        )
-        b_idx, n_idx = pick // N, pick % N
-        d, m, cd, cm = model.decode(x.reshape(B * N, C)[pick])
-        l_rc = ray_confidence_loss(
-            d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha
-        )
-        loss = config.beta * l_rc
-        terms = {"loss_rc": float(l_rc.detach())}
-        if config.gamma > 0 and len(sets) > 1:
-            y = torch.as_tensor(labels, dtype=torch.float32, device=device)[b_idx]
-            logits = model.adversarial_logits(early, pick)
-            l_adv = (torch.sigmoid(logits) - y).abs().mean()
-            loss = loss + config.gamma * l_adv
-            terms["loss_adv"] = float(l_adv.detach())
-        if config.mu > 0:
-            k = min(config.render_patches, len(pick))
-            # the photometric target is the un-jittered image (the NeRF renders true colours)
-            l_r = rendering_loss(
-                nerf,
-                model,
-                d[:k],
-                m[:k],
-                R[b_idx[:k]],
-                c[b_idx[:k]],
-                K[b_idx[:k]],
-                clean * 0.25 + 0.45,
-                b_idx[:k],
-                uv[n_idx[:k]],
-                config.render_rays,
-            ).mean()
-            loss = loss + config.mu * l_r
-            terms["loss_r"] = float(l_r.detach())
+        batch = draw_batch(sets, tens, cache, rng, device)
+        loss, terms = objective(model, batch, config, step, rng, nerf, len(sets) > 1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 10.0)
         opt.step()
         sched.step()
-        with torch.no_grad():
-            cos = (d * d_gt[b_idx, n_idx]).sum(-1).clamp(-1, 1)
-            terms["dir_err_deg"] = float(torch.rad2deg(torch.acos(cos)).mean())
-            terms["loss"] = float(loss)
+        terms["loss"] = float(loss.detach())
         for k_, v in terms.items():
             acc.setdefault(k_, []).append(v)
         if step % config.log_every == 0 or step == config.steps:

@@ -15,11 +15,11 @@ from pathlib import Path
 import luigi
 
 from tasks.anchors import BuildAnchorIndex
-from tasks.base import settings
+from tasks.base import SceneParams, settings
 from tasks.ingest import IngestQueries, IngestScene
 from tasks.localize import EvaluateScene, LocalizeQueries, RefinePoses, _Queries
 from tasks.nerf import FilterViews, FitNerf, RenderViews
-from tasks.regressor import SelectReferenceViews, TrainStage1, TrainStage2, _RegressorStage
+from tasks.regressor import RegressorSwitches, SelectReferenceViews, TrainStage1, TrainStage2
 
 # Every stage task of a scene's evaluation, in DAG order (what bench, inspection and tests
 # iterate over); IngestQueries stands in for the test split where `--queries` is given.
@@ -52,20 +52,13 @@ __all__ = [
 ]
 
 
-class _SceneWrapper(_RegressorStage, luigi.WrapperTask):
+class _SceneWrapper(RegressorSwitches, SceneParams, luigi.WrapperTask):
     """An entry point that is complete when its TARGET stage (with the same switches) is."""
 
-    STAGE = "stage2"
     TARGET: type = TrainStage2
 
     def requires(self):
         return self.clone(self.TARGET)
-
-    def complete(self):
-        return luigi.WrapperTask.complete(self)
-
-    def run(self):
-        pass
 
 
 class MapScene(_SceneWrapper):

@@ -114,13 +114,8 @@ def _jsonable(value):
     return str(value)
 
 
-class ArtifactTask(luigi.Task):
-    """A stage that materialises one versioned artifact directory.
-
-    Subclasses set CODE_VERSION (bump it when the stage's output changes for the same inputs),
-    implement ``requires()`` and ``build(out_dir) -> figures``, and may override ``config()``
-    (the resolved component config, part of the version) and ``fingerprint()``.
-    """
+class SceneParams:
+    """The parameters every task of a scene takes: which scene, which preset, which device."""
 
     scene = SceneParameter(description="scene name under the data root")
     preset = luigi.Parameter(default="", description="preset name; empty: [nacr] preset")
@@ -130,14 +125,26 @@ class ArtifactTask(luigi.Task):
         description="torch device; empty: cuda when available, else cpu",
     )
 
-    CODE_VERSION = 1
-    resources = {}
-
-    # ------------------------------------------------------------------ identity
     @property
     def preset_name(self) -> str:
         return self.preset or settings()["preset"]
 
+
+class ArtifactTask(SceneParams, luigi.Task):
+    """A stage that materialises one versioned artifact directory.
+
+    Subclasses set CODE_VERSION (bump it when the stage's output changes for the same inputs),
+    implement ``requires()`` and ``build(out_dir) -> figures``, and may override ``config()``
+    (the resolved component config, part of the version) and ``fingerprint()``. A
+    parameter named in a KEYED_ELSEWHERE of the class or its mixins keys the version only
+    through config(), fingerprint() or an upstream task, not as a parameter of its own.
+    """
+
+    CODE_VERSION = 1
+    resources = {}
+    KEYED_ELSEWHERE: tuple[str, ...] = ()
+
+    # ------------------------------------------------------------------ identity
     @property
     def torch_device(self) -> str:
         if self.device:
@@ -165,9 +172,12 @@ class ArtifactTask(luigi.Task):
         return {t.get_task_family(): t for t in req}
 
     def significant_params(self) -> dict:
+        """The parameters that key the version as themselves: the preset (resolved) and
+        every significant one not keyed elsewhere."""
+        skip = {n for c in type(self).__mro__ for n in getattr(c, "KEYED_ELSEWHERE", ())}
         out = {}
         for name, param in self.get_params():
-            if param.significant and name != "preset":
+            if param.significant and name != "preset" and name not in skip:
                 out[name] = param.serialize(getattr(self, name))
         out["preset"] = self.preset_name
         return out

@@ -69,11 +69,7 @@ class IngestQueries(ArtifactTask):
 
     CODE_VERSION = 2
     queries = luigi.Parameter(description="folder of new query images")
-
-    def significant_params(self) -> dict:
-        out = super().significant_params()
-        out.pop("queries")  # the folder's content keys the version (fingerprint), not its path
-        return out
+    KEYED_ELSEWHERE = ("queries",)  # the folder's content keys the version (fingerprint)
 
     def requires(self):
         return None

@@ -18,11 +18,11 @@ from nacr_core import geometry as geo
 
 from . import report as tasks_report
 from .anchors import BuildAnchorIndex, read_index
-from .base import machine, source_commit
+from .base import ArtifactTask, machine, source_commit
 from .common import frames, seed_of
 from .ingest import IngestQueries, IngestScene
 from .nerf import FitNerf
-from .regressor import TrainStage2, _RegressorStage
+from .regressor import RegressorSwitches, TrainStage2
 
 
 def _pose_columns(rows: list[dict]) -> dict:
@@ -66,28 +66,17 @@ def evaluate_poses(fs, poses: dict, metric: bool):
     per-query errors and their metrics summary (scale: the mapping cameras')."""
     train, test = fs.select("train"), fs.select("test")
     fids = [fs.frame_ids[i] for i in test]
-    e = metrics.pose_errors(
+    return metrics.evaluate(
         fids,
+        [poses[f].status for f in fids],
         [poses[f].R for f in fids],
         [poses[f].centre for f in fids],
+        [poses[f].row["seconds"] for f in fids],
         fs.R_N33[test],
         fs.centres_N3[test],
+        geo.scene_scale(fs.centres_N3[train]),
+        metric,
     )
-    secs = float(np.mean([poses[f].row["seconds"] for f in fids])) if fids else 0.0
-    scale = geo.scene_scale(fs.centres_N3[train])
-    summary = metrics.summarise(e, scale, metric, secs)
-    status = [poses[f].status for f in fids]
-    summary["status_counts"] = {s: status.count(s) for s in sorted(set(status))}
-    refined = [j for j, s in enumerate(status) if s == "refined"]
-    if "kept_unrefined" in status:  # NPR: its medians over the queries it refined, beside
-        sub = metrics.PoseErrors(  # those over every query
-            [fids[j] for j in refined],
-            e.rot_deg[refined],
-            e.trans[refined],
-            e.trans_along[refined],
-        )
-        summary["refined_only"] = metrics.summarise(sub, scale, metric, secs)
-    return e, summary
 
 
 class _Queries:
@@ -98,11 +87,7 @@ class _Queries:
     queries = luigi.Parameter(
         default="", description="folder of new query images + intrinsics.txt; empty: test split"
     )
-
-    def significant_params(self) -> dict:
-        out = super().significant_params()
-        out.pop("queries")
-        return out
+    KEYED_ELSEWHERE = ("queries",)
 
     def query_requires(self) -> dict:
         if not self.queries:
@@ -120,12 +105,10 @@ class _Queries:
         return scene, scene.select("test")
 
 
-class LocalizeQueries(_Queries, _RegressorStage):
+class LocalizeQueries(_Queries, RegressorSwitches, ArtifactTask):
     """Rays + confidences per patch of every query, then the pose by weighted RANSAC."""
 
     CODE_VERSION = 3
-    STAGE = "stage2"
-    resources = {}
 
     def requires(self):
         return {
@@ -186,13 +169,11 @@ class LocalizeQueries(_Queries, _RegressorStage):
         }
 
 
-class RefinePoses(_Queries, _RegressorStage):
+class RefinePoses(_Queries, RegressorSwitches, ArtifactTask):
     """NPR: PnP on the query's matches to the anchor index's frames near its CRR pose (and
     retrieval's), then the render-match-PnP rounds the preset asks for."""
 
     CODE_VERSION = 14
-    STAGE = "stage2"
-    resources = {}
 
     def requires(self):
         return {
@@ -213,7 +194,7 @@ class RefinePoses(_Queries, _RegressorStage):
         crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
         index_dir = self.upstream_dir("BuildAnchorIndex")
         (index, map_ids), cfg = read_index(index_dir), self.config()
-        rows = []
+        rows, npr_s = [], []
         for i in queries:
             fid, (query, K) = qs.frame_ids[i], qs.nerf_view(i)
             est = crr[fid]
@@ -221,9 +202,10 @@ class RefinePoses(_Queries, _RegressorStage):
             base = dict(frame_id=fid, mean_confidence=row["mean_confidence"])
             t0 = time.time()
             ref, start = refine.refine_query(model, index, query, K, est.R, est.centre, cfg)
+            npr_s.append(time.time() - t0)
             no_pose = refine.lost(ref, start)
             start = None if start is None else map_ids[start]
-            seconds = time.time() - t0 + row["seconds"]
+            seconds = npr_s[-1] + row["seconds"]  # the query's whole time: CRR, then NPR
             steps = {f"seconds_{s}": ref.steps[s] for s in dc.NPR_STEPS} if ref else {}
             if ref:
                 steps.update(renders=ref.steps["renders"], anchors=ref.anchors)
@@ -250,7 +232,6 @@ class RefinePoses(_Queries, _RegressorStage):
                 )
             )
         dc.write_table(_pose_columns(rows), dc.POSES, out_dir / "poses.parquet")
-        npr_s = [r["seconds"] - crr[r["frame_id"]].row["seconds"] for r in rows]
         renders = [r["renders"] for r in rows if "renders" in r]
         return {
             "refined": sum(r["status"] == "refined" for r in rows),
@@ -260,12 +241,10 @@ class RefinePoses(_Queries, _RegressorStage):
         }
 
 
-class EvaluateScene(_RegressorStage):
+class EvaluateScene(RegressorSwitches, ArtifactTask):
     """Errors of CRR and CRR + NPR against the ground truth, metrics.json and report.html."""
 
     CODE_VERSION = 4
-    STAGE = "stage2"
-    resources = {}
 
     def requires(self):
         return {
@@ -302,24 +281,12 @@ class EvaluateScene(_RegressorStage):
         train, test = fs.select("train"), fs.select("test")
         scale = geo.scene_scale(fs.centres_N3[train])
         metric = bool(read_manifest(ing_dir / "manifest.json")["figures"].get("metric"))
-        fids = [fs.frame_ids[i] for i in test]
-        errs, summary = {}, {}
-        cols = {k: [] for k in dc.ERRORS.columns}
+        errs, summary, statuses = {}, {}, {}
         for method, stage in (("crr", "LocalizeQueries"), ("npr", "RefinePoses")):
             poses = read_poses(self.upstream_dir(stage) / "poses.parquet")
-            e, summary[method] = evaluate_poses(fs, poses, metric)
-            errs[method] = e
-            for j, f in enumerate(fids):
-                cols["frame_id"].append(f)
-                cols["method"].append(method)
-                cols["status"].append(poses[f].status)
-                for k, v in (
-                    ("rot_deg", e.rot_deg[j]),
-                    ("trans", e.trans[j]),
-                    ("trans_rel", e.trans[j] / scale),
-                    ("trans_along", e.trans_along[j]),
-                ):
-                    cols[k].append(None if not np.isfinite(v) else float(v))
+            errs[method], summary[method] = evaluate_poses(fs, poses, metric)
+            statuses[method] = [poses[f].status for f in errs[method].frame_ids]
+        cols = metrics.error_columns(errs, statuses, scale)
         dc.write_table(cols, dc.ERRORS, out_dir / "errors.parquet")
         summary["scene_scale"] = scale
         (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2))

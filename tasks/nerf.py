@@ -40,6 +40,17 @@ class FitNerf(ArtifactTask):
     def config(self):
         return presets.resolve(self.preset_name, "nerf", nerf.NerfConfig)
 
+    def triangulation(self) -> classical.ClassicalConfig:
+        """The SIFT triangulation that gives the scene's content (normalisation, sparse
+        depth): the preset's `classical` section, which the classical peer uses too."""
+        return presets.resolve(self.preset_name, "classical", classical.ClassicalConfig)
+
+    def fingerprint(self) -> dict:
+        # a preset that changes the triangulation keys the NeRF by it; at its defaults the
+        # NeRF's config alone keys the version
+        t = self.triangulation()
+        return {} if t == classical.ClassicalConfig() else {"triangulation": dataclasses.asdict(t)}
+
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
         train, test = fs.select("train"), fs.select("test")
@@ -51,7 +62,7 @@ class FitNerf(ArtifactTask):
             np.stack(views.K),
             fs.R_N33[train],
             fs.centres_N3[train],
-            classical.ClassicalConfig(),
+            self.triangulation(),
         )
         content = cmap.points_N3
         cfg = self.config()
@@ -85,31 +96,43 @@ class FitNerf(ArtifactTask):
         }
 
 
-def _write_views(out_dir: Path, views: list[dict]) -> None:
+def _write_views(out_dir: Path, views: list[tuple[str, int, novel_views.View]]) -> None:
+    """frames.parquet and images/<slot>.png of (frame id, slot, View) triples."""
     (out_dir / "images").mkdir(exist_ok=True)
-    for v in views:
-        cv2.imwrite(str(out_dir / v["image_path"]), cv2.cvtColor(v["rgb"], cv2.COLOR_RGB2BGR))
+    paths = [f"images/{slot:05d}.png" for _, slot, _ in views]
+    for path, (_, _, v) in zip(paths, views):
+        cv2.imwrite(str(out_dir / path), cv2.cvtColor(v.rgb, cv2.COLOR_RGB2BGR))
     cols = datasets.frames_columns(
-        [v["frame_id"] for v in views],
+        [fid for fid, _, _ in views],
         ["synthetic"] * len(views),
-        [v["image_path"] for v in views],
-        np.array([v["K"] for v in views]).reshape(-1, 3, 3),
-        np.array([v["R"] for v in views]).reshape(-1, 3, 3),
-        np.array([v["c"] for v in views]).reshape(-1, 3),
-        [v["size"] for v in views],
-        appearance_codes=[v["code"] for v in views],
+        paths,
+        np.array([v.K for _, _, v in views]).reshape(-1, 3, 3),
+        np.array([v.R for _, _, v in views]).reshape(-1, 3, 3),
+        np.array([v.centre for _, _, v in views]).reshape(-1, 3),
+        [(v.rgb.shape[1], v.rgb.shape[0]) for _, _, v in views],
+        appearance_codes=[v.code for _, _, v in views],
     )
     dc.write_table(cols, dc.FRAMES, out_dir / "frames.parquet")
 
 
-class _NovelViewTask(ArtifactTask):
-    synthetic_proportion = luigi.FloatParameter(
-        default=-1.0, description="novel views per mapping frame; <0: preset"
-    )
+class NovelViewParams:
+    """How many novel views to render; it keys RenderViews through its config and FilterViews
+    through RenderViews."""
 
+    synthetic_proportion = luigi.OptionalFloatParameter(
+        default=None, description="novel views per mapping frame; unset: the preset's"
+    )
+    KEYED_ELSEWHERE = ("synthetic_proportion",)
+
+
+class _NovelViewTask(NovelViewParams, ArtifactTask):
     def view_config(self):
         cfg = presets.resolve(self.preset_name, "novel_views", novel_views.NovelViewConfig)
-        if self.synthetic_proportion >= 0:
+        if self.synthetic_proportion is not None:
+            if self.synthetic_proportion < 0:
+                raise ValueError(
+                    f"--synthetic-proportion {self.synthetic_proportion}: cannot be negative"
+                )
             cfg = dataclasses.replace(cfg, synthetic_proportion=self.synthetic_proportion)
         return cfg
 
@@ -137,7 +160,7 @@ class _NovelViewTask(ArtifactTask):
 class RenderViews(_NovelViewTask):
     """Novel views at perturbed mapping poses with perturbed appearance (first attempts)."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2
 
     def requires(self):
         return {
@@ -154,19 +177,8 @@ class RenderViews(_NovelViewTask):
         rng = np.random.default_rng(seed_of(self.version()))
         views = []
         with torch.no_grad():
-            for k, (_, K, R, c, code, rgb) in enumerate(self.candidates(count, rng)):
-                views.append(
-                    dict(
-                        frame_id=f"syn{k:05d}-a0",
-                        image_path=f"images/{k:05d}.png",
-                        K=K,
-                        R=R,
-                        c=c,
-                        code=code,
-                        rgb=rgb,
-                        size=(rgb.shape[1], rgb.shape[0]),
-                    )
-                )
+            for k, view in enumerate(self.candidates(count, rng)):
+                views.append((f"syn{k:05d}-a0", k, view))
                 if (k + 1) % 10 == 0:
                     self.set_progress_percentage(100 * (k + 1) // max(count, 1))
         _write_views(out_dir, views)
@@ -177,7 +189,7 @@ class FilterViews(_NovelViewTask):
     """BRISQUE-score every rendered view; views above the threshold are re-rendered at a new
     pose (up to max_attempts); quality.parquet records every attempt."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2
 
     def requires(self):
         return {
@@ -202,7 +214,7 @@ class FilterViews(_NovelViewTask):
         q = {k: [] for k in ("frame_id", "slot", "attempt", "brisque", "kept")}
         kept = []
         for slot in range(len(rendered)):
-            cand = (
+            view = novel_views.View(
                 slot,
                 rendered.K_N33[slot],
                 rendered.R_N33[slot],
@@ -213,25 +225,14 @@ class FilterViews(_NovelViewTask):
             for attempt in range(cfg.max_attempts):
                 if attempt:
                     with torch.no_grad():
-                        cand = (slot, *next(iter(self.candidates(1, rng)))[1:])
-                s = quality.brisque(cand[5])
+                        view = next(iter(self.candidates(1, rng)))
+                s = quality.brisque(view.rgb)
                 ok = bool(np.isfinite(s) and s <= thr)
                 fid = f"syn{slot:05d}-a{attempt}"
                 for k, v in zip(q, (fid, slot, attempt, float(s), ok)):
                     q[k].append(v)
                 if ok:
-                    kept.append(
-                        dict(
-                            frame_id=fid,
-                            image_path=f"images/{slot:05d}.png",
-                            K=cand[1],
-                            R=cand[2],
-                            c=cand[3],
-                            code=cand[4],
-                            rgb=cand[5],
-                            size=(cand[5].shape[1], cand[5].shape[0]),
-                        )
-                    )
+                    kept.append((fid, slot, view))
                     break
         _write_views(out_dir, kept)
         dc.write_table(q, dc.QUALITY, out_dir / "quality.parquet")

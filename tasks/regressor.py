@@ -16,30 +16,39 @@ from nacr_core import nerf, presets, regressor, training
 from .base import ArtifactTask
 from .common import frames, last, seed_of, write_log
 from .ingest import IngestScene
-from .nerf import FilterViews, FitNerf
+from .nerf import FilterViews, FitNerf, NovelViewParams
 
 
 class SelectReferenceViews(ArtifactTask):
-    """k-means over the mapping poses; the frames nearest the centroids condition the model."""
+    """k-means over the mapping poses; the frames nearest the centroids condition the model
+    (as many as the preset's RegressorConfig.references)."""
 
-    CODE_VERSION = 1
-    references = luigi.IntParameter(default=3, description="number of reference views")
+    CODE_VERSION = 2
 
     def requires(self):
         return IngestScene(scene=self.scene, preset=self.preset)
 
+    def config(self):
+        return {"references": self.preset_regressor().references}
+
+    def preset_regressor(self) -> regressor.RegressorConfig:
+        return presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
+
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
         train = np.array(fs.select("train"))
-        picks, clusters = regressor.select_references(
-            fs.R_N33[train], fs.centres_N3[train], self.references, seed_of(self.version())
+        picks, members = regressor.select_references(
+            fs.R_N33[train],
+            fs.centres_N3[train],
+            self.config()["references"],
+            seed_of(self.version()),
         )
         idx = train[picks]
         q = geo.quat_from_rotation(fs.R_N33[idx]).reshape(-1, 4)
         c = fs.centres_N3[idx]
         cols = {
             "frame_id": [fs.frame_ids[i] for i in idx],
-            "cluster": clusters.tolist(),
+            "members": members.tolist(),
             **{k: q[:, j] for j, k in enumerate(dc.QUAT)},
             **{k: c[:, j] for j, k in enumerate(dc.CENTRE)},
         }
@@ -47,10 +56,13 @@ class SelectReferenceViews(ArtifactTask):
         return {"references": [fs.frame_ids[i] for i in idx]}
 
 
-class _RegressorStage(ArtifactTask):
-    """Ablation switches shared by both stages (the paper's component table)."""
+class RegressorSwitches(NovelViewParams):
+    """The regressor's switches: the paper's component table, the backbone, and Stage 1's
+    length. They configure TrainStage1 and TrainStage2 and key them through their resolved
+    configs (and FilterViews, with synthetic_proportion, upstream of them). Every task after
+    the map takes them too, only to name the map it uses: they key those tasks through that
+    map's version."""
 
-    resources = {"gpu": 1}
     nerf_aug = luigi.BoolParameter(
         default=True,
         parsing=luigi.BoolParameter.EXPLICIT_PARSING,
@@ -67,30 +79,41 @@ class _RegressorStage(ArtifactTask):
         description="predict ray confidences",
     )
     single_stage = luigi.BoolParameter(default=False, description="L_R from the start")
-    mu = luigi.FloatParameter(default=-1.0, description="rendering-loss weight; <0: preset")
-    backbone = luigi.Parameter(default="", description="backbone; empty: preset")
-    backbone_weights = luigi.Parameter(
-        default="", description="backbone checkpoint file (da3: required; xfeat: the packaged one)"
+    mu = luigi.OptionalFloatParameter(
+        default=None, description="rendering-loss weight; unset: the preset's"
+    )
+    backbone = luigi.OptionalParameter(default=None, description="backbone; unset: the preset's")
+    backbone_weights = luigi.OptionalParameter(
+        default=None,
+        description="backbone checkpoint file (da3: required; xfeat: unset, the packaged one)",
     )
     bf16 = luigi.OptionalBoolParameter(
         default=None,
         description="cnn backbone in bfloat16 (true/false); unset: the preset's "
         "(cpu: where the device runs bfloat16 natively)",
     )
-    synthetic_proportion = luigi.FloatParameter(
-        default=-1.0, description="novel views per mapping frame; <0: preset"
+    stage1_steps = luigi.OptionalIntParameter(
+        default=None, description="Stage-1 optimisation steps; unset: the preset's"
     )
-    stage1_steps = luigi.IntParameter(
-        default=-1, description="Stage-1 optimisation steps; <0: preset"
+    KEYED_ELSEWHERE = (
+        "nerf_aug",
+        "reference_views",
+        "confidence",
+        "single_stage",
+        "mu",
+        "backbone",
+        "backbone_weights",
+        "bf16",
+        "stage1_steps",
     )
 
-    def significant_params(self) -> dict:
-        # the steps reach TrainStage1's version through its resolved config and every later
-        # stage's through that upstream version: the raw parameter keys nothing (so versions
-        # at the preset's steps are what they were before the parameter existed)
-        out = super().significant_params()
-        out.pop("stage1_steps")
-        return out
+
+class _Training(RegressorSwitches, ArtifactTask):
+    """What both training stages share: their configs from the preset and the switches,
+    their inputs, and training into regressor.pt + train_log.parquet."""
+
+    resources = {"gpu": 1}
+    STAGE: str  # the preset's TrainConfig section: stage1 or stage2
 
     def regressor_config(self) -> regressor.RegressorConfig:
         cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
@@ -109,12 +132,14 @@ class _RegressorStage(ArtifactTask):
     def stage_config(self, stage: str) -> training.TrainConfig:
         cfg = presets.resolve(self.preset_name, stage, training.TrainConfig)
         stage2 = presets.resolve(self.preset_name, "stage2", training.TrainConfig)
-        mu = self.mu if self.mu >= 0 else stage2.mu
+        mu = stage2.mu if self.mu is None else self.mu
+        if mu < 0:
+            raise ValueError(f"--mu {mu}: the rendering-loss weight cannot be negative")
         if not self.nerf_aug:
             cfg = dataclasses.replace(cfg, synthetic_per_step=0, gamma=0.0)
-        if stage == "stage1" and self.stage1_steps >= 0:
-            if self.stage1_steps == 0:
-                raise ValueError("--stage1-steps must be positive (or < 0: the preset's)")
+        if stage == "stage1" and self.stage1_steps is not None:
+            if self.stage1_steps <= 0:
+                raise ValueError(f"--stage1-steps {self.stage1_steps}: must be positive")
             cfg = dataclasses.replace(cfg, steps=self.stage1_steps)
         if stage == "stage2":
             return dataclasses.replace(cfg, mu=mu, steps=0 if self.single_stage else cfg.steps)
@@ -166,18 +191,10 @@ class _RegressorStage(ArtifactTask):
         return {k: last(rows, k) for k in ("loss_rc", "loss_r", "dir_err_deg")}
 
 
-class TrainStage1(_RegressorStage):
+class TrainStage1(_Training):
     """L_RC + adversarial feature alignment on a 2:1 real:rendered mix."""
 
     CODE_VERSION = 3
-
-    def significant_params(self) -> dict:
-        # mu reaches Stage 1 only through its resolved config (with single_stage), which the
-        # version holds: the raw parameter must not re-key an otherwise identical Stage 1
-        out = super().significant_params()
-        out.pop("mu")
-        return out
-
     STAGE = "stage1"
 
     def requires(self):
@@ -208,7 +225,7 @@ class TrainStage1(_RegressorStage):
         return {**figures, "synthetic_views": 0 if syn is None else len(syn.images)}
 
 
-class TrainStage2(_RegressorStage):
+class TrainStage2(_Training):
     """Stage 1's objective plus mu L_R through the frozen NeRF, at a lower learning rate."""
 
     CODE_VERSION = 3

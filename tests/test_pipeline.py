@@ -196,13 +196,14 @@ def test_stage1_steps_reach_stage_one_and_rekey_from_there(roots):
     assert (s1.stage_config("stage1").steps, default.stage_config("stage1").steps) == (7, 20)
     assert s1.version() != default.version()
     assert "stage1_steps" not in default.significant_params()
-    assert pipeline.TrainStage1(scene="demo", stage1_steps=-5).version() == default.version()
+    assert pipeline.TrainStage1(scene="demo", stage1_steps=None).version() == default.version()
     assert s1.upstream()["FilterViews"].version() == default.upstream()["FilterViews"].version()
     assert luigi.build([s1], local_scheduler=True, log_level="WARNING")
     log = dc.read_table(s1.artifact_dir / "train_log.parquet", dc.TRAIN_LOG)
     assert max(log.column("step").to_pylist()) == 7
-    with pytest.raises(ValueError, match="--stage1-steps must be positive"):
-        pipeline.TrainStage1(scene="demo", stage1_steps=0).version()
+    for bad in (0, -5):
+        with pytest.raises(ValueError, match=f"--stage1-steps {bad}: must be positive"):
+            pipeline.TrainStage1(scene="demo", stage1_steps=bad).version()
 
 
 def test_synthetic_proportion_reaches_the_rendered_views(roots):

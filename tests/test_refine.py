@@ -151,7 +151,7 @@ def test_anchors_recover_a_pose_too_far_off_for_the_render_alone(joint):
     assert np.linalg.norm(renderer.centres[0] - c) < 0.01
     # exact depth: most frames pass their self-check (the failures are SIFT's at 192 px on
     # frames that see little of their neighbour's view), the nearest ones here among them
-    near = anchors.nearest_frames(R0, c0, bank.R_N33, bank.centres_N3, bank.scale, 2)
+    near = geo.nearest_poses(R0, c0, bank.R_N33, bank.centres_N3, bank.scale, 2)
     assert bank.trusted.mean() > 0.5 and bank.trusted[near].all()
 
 
@@ -162,8 +162,8 @@ def test_retrieved_anchors_recover_a_pose_turned_around():
     # a CRR pose on the far side of the room, looking back: its nearest frames see other walls
     R0 = geo.rotation_from_axis_angle(np.deg2rad(180) * np.array([0.0, 0.0, 1.0])) @ R
     c0 = np.array([-c[0], -c[1], c[2]])
-    near = set(anchors.nearest_frames(R0, c0, bank.R_N33, bank.centres_N3, bank.scale, 2).tolist())
-    true = set(anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 4).tolist())
+    near = set(geo.nearest_poses(R0, c0, bank.R_N33, bank.centres_N3, bank.scale, 2).tolist())
+    true = set(geo.nearest_poses(R, c, bank.R_N33, bank.centres_N3, bank.scale, 4).tolist())
     assert not near & true
     feats = matching.features(query, refine.RefineConfig().sift_contrast)
     # retrieval finds them from the image alone
@@ -190,7 +190,7 @@ def test_a_query_without_an_estimate_is_refined_from_retrieval():
     R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[9]
     query = (renderer.render_image(K, R, c, 192, 144)[0] * 255).round().astype(np.uint8)
     ref, start = refine.refine_query(renderer, bank, query, K, None, None, refine.RefineConfig())
-    assert start in anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 4)
+    assert start in geo.nearest_poses(R, c, bank.R_N33, bank.centres_N3, bank.scale, 4)
     assert ref.refined, ref.note
     assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.1
     assert geo.translation_error(ref.centre_3, c) < 0.002
@@ -278,7 +278,7 @@ def test_anchor_self_check_rejects_wrong_depth():
     _, _, _, bank, mapping = anchor_scene(WrongDepth)
     R, c = mapping[3]
     assert bank.near(R, c, 2) == []  # depth 15% off: no anchor recovers its neighbour's pose
-    near = anchors.nearest_frames(R, c, bank.R_N33, bank.centres_N3, bank.scale, 2)
+    near = geo.nearest_poses(R, c, bank.R_N33, bank.centres_N3, bank.scale, 2)
     assert all(rot > 1.0 or tr > 0.02 for rot, tr in bank.checks[near])
     # the same frames with the exact depth pass
     assert anchor_scene(AnalyticRenderer)[3].trusted[near].all()

@@ -174,9 +174,9 @@ def test_reference_selection_picks_one_frame_per_pose_cluster():
         [rng.normal(loc=p, scale=0.05, size=(10, 3)) for p in ([0, 0, 0], [3, 0, 0], [0, 3, 0])]
     )
     R = np.repeat(np.eye(3)[None], 30, 0)
-    picks, clusters = regressor.select_references(R, centres, 3, seed=0)
+    picks, members = regressor.select_references(R, centres, 3, seed=0)
     assert sorted(p // 10 for p in picks) == [0, 1, 2]
-    assert list(clusters) == [0, 1, 2]
+    assert list(members) == [10, 10, 10]  # each pick stands for its ten poses
 
 
 def test_rendering_loss_moves_a_perturbed_ray_towards_the_true_one(sphere_nerf):
