@@ -2,8 +2,11 @@
 peer, ablations and scaling. Prints JSON lines and a table.
 
     python -m bench.run [--scenes demo fox temple_ring] [--preset cpu] [--ablations]
-                        [--scaling] [--scaling-preset P] [--skip-scene-rows]
-                        [--out bench-artifacts]
+                        [--scaling] [--scaling-preset P] [--scaling-factors 1 4 16]
+                        [--scaling-map-only 50] [--skip-scene-rows] [--out bench-artifacts]
+
+--scaling: the demo with N times its mapping frames (demo_xN, the same queries), evaluated
+end to end for each --scaling-factors N and mapped only for each --scaling-map-only N.
 
 demo is generated under <out>/data; the real scenes are read from ../shared/data.
 """
@@ -168,35 +171,52 @@ def run_solver() -> dict:
     return solver.main(repeats=30)
 
 
-def run_scaling(preset: str, out: Path):
-    """The 1x, 2x, 4x rows, each yielded as soon as its map is built."""
+SCALING = (1, 4, 16)  # demo_xN evaluated end to end
+SCALING_MAP_ONLY = (50,)  # demo_xN mapped (MapScene) only
+
+
+def run_scaling(preset: str, out: Path, factors=SCALING, map_only=SCALING_MAP_ONLY):
+    """A row per demo_xN (`factors` end to end, `map_only` through MapScene), each yielded
+    once built: per stage its seconds, peak RSS, artifact size and work counts; the map's
+    time and memory against the 1x map's; CRR and NPR accuracy and seconds a query."""
     import pipeline
     from nacr_core import demo, presets
 
     base = presets.resolve(preset, "demo", demo.DemoConfig)
     first = None
-    for factor in (1, 2, 4):
-        cfg = demo.DemoConfig(
-            **{**base.__dict__, "frames_per_sequence": base.frames_per_sequence * factor}
-        )
-        root = out / f"scaling-x{factor}"
-        if demo.generated_with(out / "data" / "demo", cfg):
-            root = out  # the demo scene row's own map: reused, not rebuilt
-        demo.generate(root / "data" / "demo", cfg)
-        with roots(root / "data", root / "artifacts", preset):
-            if not luigi.build(
-                [pipeline.MapScene(scene="demo")], local_scheduler=True, log_level="WARNING"
-            ):
-                raise RuntimeError("MapScene failed in the scaling run")
-            ms = [_manifest(root / "artifacts", "demo", st) for st in MAP_STAGES]
+    for factor in sorted({*factors, *map_only}):
+        scene = "demo" if factor == 1 else f"demo_x{factor}"
+        whole = factor in factors
+        with roots(out / "data", out / "artifacts", preset):
+            task = (pipeline.EvaluateScene if whole else pipeline.MapScene)(scene=scene)
+            if not luigi.build([task], local_scheduler=True, log_level="WARNING"):
+                raise RuntimeError(f"the scaling run failed for {scene}")
+        stages = STAGES if whole else MAP_STAGES
+        ms = {st: _manifest(out / "artifacts", scene, st) for st in stages}
         row = {
             "bench": "scaling",
             "preset": preset,
             "factor": factor,
             "mapping_frames": base.frames_per_sequence * factor * base.mapping_sequences,
-            "map_s": sum(m["duration_s"] for m in ms),
-            "map_peak_mb": max(m.get("peak_rss_mb") or 0 for m in ms),
+            "map_s": sum(ms[s]["duration_s"] for s in MAP_STAGES),
+            "map_peak_mb": max(ms[s].get("peak_rss_mb") or 0 for s in MAP_STAGES),
         }
+        for st, m in ms.items():
+            d = out / "artifacts" / scene / st / m["version"]
+            row[f"{st}_s"] = m["duration_s"]
+            row[f"{st}_peak_mb"] = m.get("peak_rss_mb")
+            row[f"{st}_mb"] = sum(f["bytes"] for f in m["files"].values()) / 2**20
+            row.update({f"{st}_{k}": v for k, v in m.get("work", {}).items()})
+            assert d.is_dir()
+        if whole:
+            metrics = json.loads(
+                (
+                    out / "artifacts" / scene / "EvaluateScene" / "latest" / "metrics.json"
+                ).read_text()
+            )
+            for method in ("crr", "npr"):
+                for k in METRIC_KEYS:
+                    row[f"{method}_{k}"] = metrics[method][k]
         first = first or row
         row["time_ratio"] = row["map_s"] / first["map_s"]
         row["memory_ratio"] = row["map_peak_mb"] / first["map_peak_mb"]
@@ -237,7 +257,11 @@ def present(scenes: list[str]) -> list[str]:
 def main(argv=None) -> list[dict]:
     ap = scene_parser(__doc__)
     ap.add_argument("--ablations", action="store_true", help="the component table, per scene")
-    ap.add_argument("--scaling", action="store_true", help="demo with 1x, 2x, 4x frames")
+    ap.add_argument(
+        "--scaling", action="store_true", help="demo_xN: 1x, 4x, 16x end to end, 50x mapped"
+    )
+    ap.add_argument("--scaling-factors", type=int, nargs="+", default=list(SCALING))
+    ap.add_argument("--scaling-map-only", type=int, nargs="*", default=list(SCALING_MAP_ONLY))
     ap.add_argument(
         "--skip-scene-rows", action="store_true", help="only the ablation / scaling rows"
     )
@@ -260,7 +284,8 @@ def main(argv=None) -> list[dict]:
                 rows.append(r)
                 print(json.dumps(r), flush=True)
     if args.scaling:
-        for r in run_scaling(args.scaling_preset or args.preset, args.out):
+        preset = args.scaling_preset or args.preset
+        for r in run_scaling(preset, args.out, args.scaling_factors, args.scaling_map_only):
             rows.append(r)
             print(json.dumps(r), flush=True)
     scenes = [r for r in rows if r["bench"] == "scene"]
@@ -317,6 +342,12 @@ def main(argv=None) -> list[dict]:
                     "map_peak_mb",
                     "time_ratio",
                     "memory_ratio",
+                    "crr_median_rot_deg",
+                    "crr_median_trans_rel",
+                    "npr_median_rot_deg",
+                    "npr_median_trans_rel",
+                    "crr_seconds_per_query",
+                    "npr_seconds_per_query",
                 ],
             )
         )

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import audit
+from . import audit, work
 from . import geometry as geo
 
 log = logging.getLogger("nacr")
@@ -272,6 +272,7 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise SceneError(f"{path}: image is missing")
     if path.stat().st_size == 0:
         raise SceneError(f"{path}: image file is empty (0 bytes)")
+    work.count(work.IMAGES_READ)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise SceneError(f"{path}: image cannot be decoded")
@@ -284,6 +285,7 @@ def read_source_rgb(path: Path) -> np.ndarray:
     warns about); grayscale to three equal channels; 16-bit to 8-bit (v / 257, so 65535 is
     255); floating point (EXR, HDR) clipped to [0, 1]; an alpha channel composited over
     white."""
+    work.count(work.IMAGES_READ)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise SceneError(f"{path}: image cannot be decoded")
@@ -802,6 +804,7 @@ class FrameSet:
 
 
 def _read_rgb(path: Path) -> np.ndarray:
+    work.count(work.IMAGES_READ)
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise SceneError(f"{path}: image cannot be decoded")

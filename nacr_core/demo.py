@@ -12,6 +12,7 @@ import fcntl
 import json
 import logging
 import os
+import re
 import shutil
 import uuid
 from dataclasses import asdict, dataclass
@@ -52,6 +53,16 @@ class DemoConfig:
     """Relative brightness/tint change of the query sequence (0 = same lighting)."""
     seed: int = 0
     """Seed of the textures and trajectories."""
+    mapping_factor: int = 1
+    """N for `demo_xN`: each mapping sequence N times as dense along the same path, with the
+    same queries (the demo's)."""
+
+
+def factor_of(scene: str) -> int | None:
+    """N where `scene` names the built-in demo with N times its mapping frames (`demo` and
+    `demo_x1`: 1, `demo_x16`: 16), else None."""
+    m = re.fullmatch(r"demo(?:_x([1-9][0-9]*))?", scene, flags=re.IGNORECASE)
+    return None if m is None else int(m.group(1) or 1)
 
 
 def _texture_params(seed: int):
@@ -166,8 +177,7 @@ def config_of(root: Path) -> DemoConfig | None:
 
 def generated_with(root: Path, config: DemoConfig) -> bool:
     """Whether `root` holds the demo scene generated with `config`."""
-    f = Path(root) / "demo.json"
-    return f.is_file() and json.loads(f.read_text()) == asdict(config)
+    return config_of(root) == config
 
 
 def generate(root: Path, config: DemoConfig) -> Path:
@@ -191,30 +201,23 @@ def _generate(root: Path, config: DemoConfig) -> None:
         log.info("demo: %s holds another config's scene; regenerating it", root)
     rng = np.random.default_rng(config.seed + 1)
     K = intrinsics(config)
-    seqs = [
-        (
-            "train",
-            f"seq{i + 1}",
-            trajectory(
-                rng,
-                config.frames_per_sequence,
-                phase=i * 0.7,
-                radius=0.5 + 0.2 * i,
-                height=1.2 + 0.2 * i,
-            ),
-            (1.0, 1.0, 1.0),
-        )
-        for i in range(config.mapping_sequences)
-    ]
+
+    def mapping(rng, frames):
+        return [
+            trajectory(rng, frames, phase=i * 0.7, radius=0.5 + 0.2 * i, height=1.2 + 0.2 * i)
+            for i in range(config.mapping_sequences)
+        ]
+
+    # the queries are drawn after the demo's own mapping sequences, and a denser demo's
+    # mapping sequences from a stream of their own, so every demo_xN has the same queries
+    paths = mapping(rng, config.frames_per_sequence)
+    queries = trajectory(rng, config.query_frames, phase=0.35, radius=0.6, height=1.3)
+    if config.mapping_factor > 1:
+        dense = np.random.default_rng([config.seed + 1, config.mapping_factor])
+        paths = mapping(dense, config.frames_per_sequence * config.mapping_factor)
     lc = config.lighting_change
-    seqs.append(
-        (
-            "test",
-            "seq9",
-            trajectory(rng, config.query_frames, phase=0.35, radius=0.6, height=1.3),
-            (1 - lc, 1 - lc / 2, 1 + lc / 2),
-        )
-    )
+    seqs = [("train", f"seq{i + 1}", p, (1.0, 1.0, 1.0)) for i, p in enumerate(paths)]
+    seqs.append(("test", "seq9", queries, (1 - lc, 1 - lc / 2, 1 + lc / 2)))
     tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:6]}")
     old = root.with_name(f".{root.name}.old-{uuid.uuid4().hex[:6]}")
     for split, _, _, _ in seqs:

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
+from . import work
 
 
 class Features(NamedTuple):
@@ -36,6 +37,7 @@ def features(rgb: np.ndarray, contrast: float = 0.04) -> Features:
 
 def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
     """Index pairs (i in a, j in b) (M, 2) passing Lowe's ratio test."""
+    work.count(work.PAIRS_MATCHED)
     if len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), int)
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_a, desc_b, k=2)
@@ -78,6 +80,7 @@ def xfeat_features(rgb: np.ndarray, top_k: int) -> Features:
 def mutual_pairs(desc_a: np.ndarray, desc_b: np.ndarray, min_cossim: float) -> np.ndarray:
     """Index pairs (i in a, j in b) (M, 2) of unit descriptors that are each other's nearest
     neighbour with cosine similarity above min_cossim."""
+    work.count(work.PAIRS_MATCHED)
     if len(desc_a) == 0 or len(desc_b) == 0:
         return np.zeros((0, 2), int)
     sim = desc_a @ desc_b.T
@@ -96,6 +99,7 @@ def lighterglue_pairs(a: Features, b: Features, min_conf: float) -> np.ndarray:
     scene share a size, and XFeat's keypoints reach its edges)."""
     import torch
 
+    work.count(work.PAIRS_MATCHED)
     if len(a.uv) < 2 or len(b.uv) < 2:
         return np.zeros((0, 2), int)
     if "net" not in _LIGHTERGLUE:

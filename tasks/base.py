@@ -32,6 +32,7 @@ import luigi
 import torch
 
 from data_contracts import ContractError, read_manifest, validate_manifest
+from nacr_core import work
 from nacr_core.presets import PRESETS
 
 log = logging.getLogger("nacr")
@@ -270,7 +271,7 @@ class ArtifactTask(SceneParams, luigi.Task):
             "%s[%s] %s: building into %s", self.get_task_family(), self.scene, self.version(), tmp
         )
         try:
-            with peak:
+            with peak, work.measure() as counts:
                 try:
                     figures = self.build(tmp) or {}
                 except OSError as e:  # disk full, quota, I/O error: say where it was writing
@@ -291,6 +292,7 @@ class ArtifactTask(SceneParams, luigi.Task):
                 "commit": source_commit(),
                 "packages": _package_versions(),
                 "figures": _jsonable(figures),
+                "work": dict(sorted(counts.items())),
                 "files": {
                     str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
                     for p in sorted(tmp.rglob("*"))

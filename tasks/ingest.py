@@ -3,6 +3,7 @@ IngestQueries: a folder of new query images -> queries.parquet + images."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import luigi
@@ -24,12 +25,13 @@ class IngestScene(ArtifactTask):
 
     def scene_dir(self) -> Path:
         root = Path(settings()["data_root"])
-        # the built-in demo, (re)generated where absent or made with another preset's config;
-        # a scene of the user's own named demo (no demo.json) is left alone
-        if self.scene.lower() == "demo" and (
-            not (root / "demo").is_dir() or demo.config_of(root / "demo") is not None
-        ):
-            demo.generate(root / "demo", presets.resolve(self.preset_name, "demo", demo.DemoConfig))
+        # the built-in demo (`demo`, or `demo_xN` with N times its mapping frames),
+        # (re)generated where absent or made with another config; a scene of the user's own
+        # of that name (no demo.json) is left alone
+        factor, d = demo.factor_of(self.scene), root / self.scene
+        if factor is not None and (not d.is_dir() or demo.config_of(d) is not None):
+            cfg = presets.resolve(self.preset_name, "demo", demo.DemoConfig)
+            demo.generate(d, dataclasses.replace(cfg, mapping_factor=factor))
         return datasets.resolve_scene_dir(root, self.scene)
 
     def fingerprint(self) -> dict:

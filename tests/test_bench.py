@@ -11,6 +11,7 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     monkeypatch.setenv("NACR_PRESET", "tiny")
     rows = run.main(
         ["--scenes", "demo", "--preset", "tiny", "--ablations", "--scaling", "--out", str(tmp_path)]
+        + ["--scaling-factors", "1", "2", "--scaling-map-only", "4"]
     )
     solver = [r for r in rows if r["bench"] == "solver"][0]
     assert solver["rays"] == 972 and solver["median_ms"] > 0
@@ -49,6 +50,10 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     for r in scaling:
         assert r["map_s"] > 0 and r["map_peak_mb"] > 50
         assert math.isfinite(r["time_ratio"]) and math.isfinite(r["memory_ratio"])
+        assert r["IngestScene_images_read"] > 0 and r["FitNerf_mb"] > 0
+    # 1x and 2x end to end (1x: the scene row's own map), 4x mapped only
+    assert scaling[0]["npr_median_rot_deg"] == scene["npr_median_rot_deg"]
+    assert "npr_seconds_per_query" in scaling[1] and "npr_seconds_per_query" not in scaling[2]
 
     # bench.npr with the preset's settings on that map reproduces RefinePoses' figures (the
     # same NeRF, CRR poses and seeded PnP); a second variant runs beside it under its label

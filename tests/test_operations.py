@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -210,10 +212,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_central_scheduler_with_two_workers(roots, tmp_path):
-    data, art = roots
-    demo.generate(data / "a", TINY_DEMO)
-    demo.generate(data / "b", TINY_DEMO)
+@contextlib.contextmanager
+def luigid(tmp_path: Path, data: Path, art: Path):
+    """A central scheduler on a free local port; yields (port, the environment of a worker
+    that uses it, with its own copy of luigi.cfg)."""
     port = _free_port()
     cfg = tmp_path / "central.cfg"
     cfg.write_text(
@@ -243,21 +245,31 @@ def test_central_scheduler_with_two_workers(roots, tmp_path):
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
             time.sleep(0.1)
+        yield port, env
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def remap_cmd(port: int, workers: int) -> list[str]:
+    return luigi_cmd(
+        "RemapScenes",
+        "--workers",
+        str(workers),
+        "--scheduler-host",
+        "127.0.0.1",
+        "--scheduler-port",
+        str(port),
+    )
+
+
+def test_central_scheduler_with_two_workers(roots, tmp_path):
+    data, art = roots
+    demo.generate(data / "a", TINY_DEMO)
+    demo.generate(data / "b", TINY_DEMO)
+    with luigid(tmp_path, data, art) as (port, env):
         r = subprocess.run(
-            luigi_cmd(
-                "RemapScenes",
-                "--workers",
-                "2",
-                "--scheduler-host",
-                "127.0.0.1",
-                "--scheduler-port",
-                str(port),
-            ),
-            cwd=REPO,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=600,
+            remap_cmd(port, 2), cwd=REPO, env=env, capture_output=True, text=True, timeout=600
         )
         assert r.returncode == 0, r.stdout + r.stderr
         # the central scheduler saw the tasks of both scenes through
@@ -268,6 +280,55 @@ def test_central_scheduler_with_two_workers(roots, tmp_path):
         assert sorted(t["params"]["scene"] for t in done.values()) == ["a", "b"]
         for scene in ("a", "b"):
             assert latest(art / scene, "EvaluateScene") is not None
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
+
+
+def test_two_worker_hosts_share_one_scheduler_and_artifact_root(roots, tmp_path):
+    """Two worker processes started as two hosts would start them (each in its own working
+    folder with its own copy of the config) against one luigid and one artifact root, over
+    four scenes: every stage of every scene is built once, by one of them, and no two
+    `gpu` tasks (FitNerf, the anchor index, the training stages) ever run at once."""
+    data, art = roots
+    scenes = ["a", "b", "c", "d"]
+    for scene in scenes:
+        demo.generate(data / scene, TINY_DEMO)
+    with luigid(tmp_path, data, art) as (port, env):
+        env = {**env, "NACR_THREADS": "1"}
+        hosts = []
+        for name in ("host1", "host2"):
+            (tmp_path / name).mkdir()
+            hosts.append(  # each host's own pid lock, as on its own disk
+                subprocess.Popen(
+                    [
+                        *remap_cmd(port, 1),
+                        "--lock-pid-dir",
+                        str(tmp_path / name),
+                        "--worker-keep-alive",
+                    ],
+                    cwd=tmp_path / name,
+                    env=env,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
+            )
+        logs = [h.communicate(timeout=900)[0] for h in hosts]
+        # a host that finds tasks another host ran or runs exits with already_running (10)
+        # or not_run (25), luigi.cfg's [retcode]; failures would be 30 and above
+        assert {h.returncode for h in hosts} <= {0, 10, 25}, "\n".join(logs)
+    built = re.findall(r"nacr: (\w+)\[(\w+)\] \w+: building into", "\n".join(logs))
+    stages = pipeline.STAGES
+    assert sorted(built) == sorted((st, sc) for st in stages for sc in scenes)
+    assert all(re.search(r": building into", log) for log in logs), "one host built nothing"
+    runs = []
+    for scene in scenes:
+        for st in stages:
+            done = [d for d in (art / scene / st).iterdir() if not d.name.startswith(".")]
+            assert [d.name for d in done if d.name != "latest"] == [latest(art / scene, st)]
+            if getattr(pipeline, st).resources.get("gpu"):
+                m = json.loads((art / scene / st / "latest" / "manifest.json").read_text())
+                runs.append((m["started"], m["finished"], f"{st}[{scene}]"))
+    runs.sort()
+    gpu = [st for st in stages if getattr(pipeline, st).resources.get("gpu")]
+    assert len(gpu) >= 3 and len(runs) == len(gpu) * len(scenes)
+    for (_, end, a), (start, _, b) in zip(runs, runs[1:]):
+        assert end <= start, f"{a} and {b} held the gpu resource at once"

@@ -11,6 +11,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .. import geometry as geo
+from .. import work
 from .config import NerfConfig
 from .encoding import HashEncoding, contract, sh_encoding
 from .sampling import median_depth, sample_pdf, spacing_to_t, t_to_spacing, volume_weights
@@ -123,6 +124,7 @@ class SceneNerf(nn.Module):
         return spacing_to_t(s), s, s_props, w_props
 
     def render_normalised(self, o_R3, d_R3, app_RA, t_RS1=None, jitter=False, gen=None):
+        work.count(work.RAYS_RENDERED, o_R3.shape[0])
         extras = {}
         if t_RS1 is None:
             t_RS1, s, s_props, w_props = self.sample(o_R3.detach(), d_R3.detach(), jitter, gen)
