@@ -12,6 +12,8 @@ import torch
 
 import data_contracts as dc
 from nacr_core import classical, datasets, nerf, novel_views, presets, quality
+from nacr_core import geometry as geo
+from nacr_core.nerf import heldout
 
 from .base import ArtifactTask
 from .common import frames, last, seed_of, write_log
@@ -31,7 +33,7 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 5
+    CODE_VERSION = 6
     resources = {"gpu": 1}
 
     def requires(self):
@@ -80,14 +82,19 @@ class FitNerf(ArtifactTask):
         )
         model.save(out_dir / "nerf.pt")
         write_log(rows, out_dir / "train_log.parquet")
-        psnrs = []
-        for i in test:
-            real, K = fs.nerf_view(i)
-            h, w = real.shape[:2]
-            rgb, _, _ = model.render_image(K, fs.R_N33[i], fs.centres_N3[i], w, h)
-            psnrs.append(nerf.psnr(rgb, real / 255.0))
+        # held-out views: PSNR by region, and depth at the triangulated points they see
+        held = heldout.summary(
+            heldout.evaluate(
+                model,
+                training_views(fs, test),
+                views,
+                geo.scene_scale(fs.centres_N3[train]),
+                self.triangulation(),
+            )
+        )
         return {
-            "heldout_psnr": float(np.mean(psnrs)) if psnrs else None,
+            "heldout_psnr": held["psnr"],
+            **{f"heldout_{k}": v for k, v in held.items() if k != "psnr"},
             "train_psnr": last(rows, "train_psnr"),
             "steps": cfg.steps,
             "normalisation": kind,

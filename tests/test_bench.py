@@ -3,7 +3,9 @@
 import json
 import math
 
-from bench import fit, npr, run
+import pytest
+
+from bench import fit, nerf, npr, run
 from tasks.common import seed_of
 
 
@@ -54,6 +56,16 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     # 1x and 2x end to end (1x: the scene row's own map), 4x mapped only
     assert scaling[0]["npr_median_rot_deg"] == scene["npr_median_rot_deg"]
     assert "npr_seconds_per_query" in scaling[1] and "npr_seconds_per_query" not in scaling[2]
+
+    # bench.nerf on that map's NeRF: a row per held-out view and their summary, whose
+    # mean PSNR is FitNerf's own held-out figure
+    held = nerf.main(
+        ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", "--appearance"]
+    )
+    assert [r["view"] for r in held][-1] == "all" and len(held) == 1 + 4
+    assert all(math.isfinite(r["psnr_right_fitted_code"]) for r in held)
+    assert held[-1]["psnr"] == pytest.approx(scene["heldout_psnr"], rel=1e-6)
+    assert held[-1]["depth_points"] == sum(r["depth_points"] for r in held[:-1])
 
     # bench.npr with the preset's settings on that map reproduces RefinePoses' figures (the
     # same NeRF, CRR poses and seeded PnP); a second variant runs beside it under its label

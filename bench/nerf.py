@@ -1,0 +1,90 @@
+"""Where a scene NeRF's held-out error lies: per held-out view its PSNR over the image, the
+content (the hull of the SIFT points it shares with its nearest mapping views) against the
+rest and the centre against the border, and its depth at those points over the scene scale
+(`nacr_core.nerf.heldout`, what FitNerf reports). Reads the NeRF of
+<out>/artifacts/<scene>/FitNerf/latest, built where there is none.
+
+    python -m bench.nerf [--scenes demo fox temple_ring] [--preset cpu] [--out bench-artifacts]
+                         [--appearance]
+
+--appearance: also each view's right half with the mean appearance code and with a code
+fitted to its left half (`heldout.appearance_on_half`), which tells how much of the error is
+lighting the NeRF never saw.
+"""
+
+from __future__ import annotations
+
+import json
+
+import luigi
+
+from bench.run import data_root_for, present, roots, scene_parser, table
+from nacr_core import classical, nerf, presets
+from nacr_core import geometry as geo
+from nacr_core.nerf import heldout
+from tasks.common import frames
+from tasks.nerf import training_views
+
+KEYS = [
+    "scene",
+    "view",
+    "psnr",
+    "psnr_content",
+    "psnr_background",
+    "psnr_centre",
+    "psnr_border",
+    "depth_err_rel",
+    "depth_points",
+]
+
+
+def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
+    import pipeline
+
+    art = out / "artifacts" / scene
+    with roots(data_root_for(scene, out), out / "artifacts", preset):
+        if not (art / "FitNerf" / "latest").is_dir():
+            task = pipeline.FitNerf(scene=scene)
+            assert luigi.build([task], local_scheduler=True, log_level="WARNING")
+        fs = frames(art / "IngestScene" / "latest")
+        train, test = fs.select("train"), fs.select("test")
+        model = nerf.SceneNerf.load(art / "FitNerf" / "latest" / "nerf.pt")
+        per_view = heldout.evaluate(
+            model,
+            training_views(fs, test),
+            training_views(fs, train),
+            geo.scene_scale(fs.centres_N3[train]),
+            presets.resolve(preset, "classical", classical.ClassicalConfig),
+        )
+        rows = [
+            {"scene": scene, "view": fs.frame_ids[i], **{k: v for k, v in p.items() if k in KEYS}}
+            for i, p in zip(test, per_view)
+        ]
+        for r, i in zip(rows, test) if appearance else ():
+            rgb, K = fs.nerf_view(i)
+            pose = (K, fs.R_N33[i], fs.centres_N3[i])
+            r["psnr_right_mean_code"] = heldout.right_half_psnr(model, rgb, *pose)
+            code = heldout.appearance_on_half(model, rgb, *pose)
+            r["psnr_right_fitted_code"] = heldout.right_half_psnr(model, rgb, *pose, code)
+    summary = {"scene": scene, "view": "all", **heldout.summary(per_view)}
+    for k in ("psnr_right_mean_code", "psnr_right_fitted_code") if appearance else ():
+        summary[k] = sum(r[k] for r in rows) / len(rows)
+    return [*rows, summary]
+
+
+def main(argv=None) -> list[dict]:
+    ap = scene_parser(__doc__)
+    ap.add_argument("--appearance", action="store_true", help="fit codes on half images")
+    args = ap.parse_args(argv)
+    rows = []
+    for scene in present(args.scenes):
+        for r in run(scene, args.preset, args.out, args.appearance):
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    extra = ["psnr_right_mean_code", "psnr_right_fitted_code"] if args.appearance else []
+    print("\n" + table(rows, KEYS + extra))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

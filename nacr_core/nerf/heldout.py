@@ -1,0 +1,140 @@
+"""Where a NeRF's error on views it was not fitted on lies. Per held-out view: PSNR over the
+whole image, over the content (the hull of the SIFT points it shares with its nearest
+mapping views, triangulated at the known poses) against the rest, and over the image centre
+against its border; and the NeRF's depth at those points' keypoints against their
+distance, over the scene scale."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .. import classical
+from .. import geometry as geo
+
+
+def seen_points(rgb, K_33, R_wfc_33, centre_3, mapping, scale: float, config, near: int = 4):
+    """(keypoints (M, 2), points (M, 3)): SIFT points of a view at its true pose triangulated
+    with its `near` nearest mapping views (`mapping`: a TrainingViews) as the NeRF's own
+    sparse depth is (`classical.build_map` with `config`), kept where they reproject within
+    the config's threshold in both views: the points this view shows, with their
+    keypoints."""
+    R_N33, c_N3 = np.asarray(mapping.R_world_from_cam), np.asarray(mapping.centres)
+    idx = geo.nearest_poses(R_wfc_33, centre_3, R_N33, c_N3, scale, near)
+    cmap = classical.build_map(
+        [rgb, *(mapping.images[i] for i in idx)],
+        np.array([K_33, *(mapping.K[i] for i in idx)]),
+        np.concatenate([[R_wfc_33], R_N33[idx]]),
+        np.concatenate([[centre_3], c_N3[idx]]),
+        config,
+    )
+    mine = (cmap.image_of_point_N == 0) | (cmap.other_image_N == 0)
+    side = np.where(cmap.image_of_point_N == 0, 0, 1)
+    uv = cmap.uv_N22[np.arange(len(side)), side]
+    return uv[mine].reshape(-1, 2), cmap.points_N3[mine].reshape(-1, 3)
+
+
+def _psnr(a, b, mask) -> float | None:
+    if not mask.any():
+        return None
+    mse = float(((a[mask] - b[mask]) ** 2).mean())
+    return float(-10 * np.log10(max(mse, 1e-10)))
+
+
+def regions(shape_hw, uv_M2) -> dict[str, np.ndarray]:
+    """Masks of the content (the convex hull of `uv_M2`; nothing with fewer than 3 points),
+    the background (the rest), the centre (the middle half of each side, a quarter of the
+    image) and the border (the rest)."""
+    h, w = shape_hw
+    content = np.zeros((h, w), np.uint8)
+    if len(uv_M2) >= 3:
+        hull = cv2.convexHull(np.round(uv_M2 - 0.5).astype(np.int32))
+        cv2.fillConvexPoly(content, hull, 1)
+    centre = np.zeros((h, w), bool)
+    centre[h // 4 : h - h // 4, w // 4 : w - w // 4] = True
+    content = content.astype(bool)
+    return {"content": content, "background": ~content, "centre": centre, "border": ~centre}
+
+
+def view_errors(rendered_rgb, depth_hw, real_rgb, uv_M2, X_M3, centre_3, scale: float) -> dict:
+    """One held-out view's figures: psnr, psnr_<region> for each of `regions`, and the
+    median relative depth error at its seen points (None without any) and their count.
+    `rendered_rgb`, `real_rgb`: (H, W, 3) in [0, 1]; depth along each pixel's unit ray."""
+    h, w = depth_hw.shape
+    out = {"psnr": _psnr(rendered_rgb, real_rgb, np.ones((h, w), bool))}
+    for name, mask in regions((h, w), uv_M2).items():
+        out[f"psnr_{name}"] = _psnr(rendered_rgb, real_rgb, mask)
+    px = np.clip(np.floor(uv_M2).astype(int), 0, [w - 1, h - 1]).reshape(-1, 2)
+    d = depth_hw[px[:, 1], px[:, 0]]
+    err = np.abs(d - np.linalg.norm(X_M3 - centre_3, axis=1)) / max(scale, 1e-9)
+    err = err[np.isfinite(err)]
+    out["depth_err_rel"] = float(np.median(err)) if len(err) else None
+    out["depth_points"] = int(len(err))
+    out["depth_errors"] = err
+    return out
+
+
+def evaluate(model, views, mapping, scale: float, config) -> list[dict]:
+    """`view_errors` of every view of `views` (a TrainingViews at the NeRF's resolution,
+    with their true poses) against points triangulated with the `mapping` views (`config`:
+    a ClassicalConfig), each rendered once with the mean appearance code."""
+    out = []
+    for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres):
+        h, w = rgb.shape[:2]
+        rendered, depth, _ = model.render_image(K, R, c, w, h)
+        uv, X = seen_points(rgb, K, R, np.asarray(c), mapping, scale, config)
+        out.append(view_errors(rendered, depth, rgb / 255.0, uv, X, np.asarray(c), scale))
+    return out
+
+
+def summary(per_view: list[dict]) -> dict:
+    """The mean of each PSNR over the views, and the median depth error over every seen
+    point of every view (with their count)."""
+    out = {}
+    for k in ("psnr", *(f"psnr_{r}" for r in ("content", "background", "centre", "border"))):
+        v = [p[k] for p in per_view if p[k] is not None]
+        out[k] = float(np.mean(v)) if v else None
+    err = np.concatenate([p["depth_errors"] for p in per_view] + [np.zeros(0)])
+    out["depth_err_rel"] = float(np.median(err)) if len(err) else None
+    out["depth_points"] = int(len(err))
+    return out
+
+
+def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=60, rays=2048, lr=0.05):
+    """An appearance code fitted to the left half of a view (the NeRF frozen; Adam on the
+    code alone, from the mean code), as nerfstudio evaluates held-out views: the right half
+    then measures the geometry and colour, not the lighting the NeRF never saw."""
+    import torch
+
+    h, w = rgb.shape[:2]
+    o, d = geo.pixel_rays(K_33, R_wfc_33, centre_3, w, h)
+    left = (np.arange(h * w) % w) < w // 2
+    target = torch.as_tensor(rgb.reshape(-1, 3)[left] / 255.0, dtype=torch.float32)
+    o, d = (torch.as_tensor(a[left], dtype=torch.float32) for a in (o, d))
+    code = model.appearance.weight.detach().mean(0).clone().requires_grad_(True)
+    opt = torch.optim.Adam([code], lr=lr)
+    gen = torch.Generator().manual_seed(0)
+    frozen = [p for p in model.parameters() if p.requires_grad]
+    for p in frozen:
+        p.requires_grad_(False)
+    try:
+        for _ in range(steps):
+            pick = torch.randint(len(o), (min(rays, len(o)),), generator=gen)
+            out, _, _ = model.render(o[pick], d[pick], code.expand(len(pick), -1))
+            loss = ((out - target[pick]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        for p in frozen:
+            p.requires_grad_(True)
+    return code.detach()
+
+
+def right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code=None) -> float:
+    """PSNR of the view's right half rendered with `code` (None: the mean code)."""
+    h, w = rgb.shape[:2]
+    out, _, _ = model.render_image(K_33, R_wfc_33, centre_3, w, h, code)
+    right = np.zeros((h, w), bool)
+    right[:, w // 2 :] = True
+    return _psnr(out, rgb / 255.0, right)

@@ -1,0 +1,63 @@
+"""The held-out NeRF figures against closed forms and the demo room's exact ray caster."""
+
+import numpy as np
+import pytest
+from room import AnalyticRenderer
+
+from nacr_core import classical, demo
+from nacr_core.nerf import TrainingViews, heldout
+
+W, H = 192, 144
+
+
+def test_view_errors_by_region_and_depth_are_the_closed_forms():
+    real = np.full((H, W, 3), 0.5)
+    rendered = real.copy()
+    rendered[:, : W // 2] += 0.1  # the left half off by 0.1: PSNR 20 dB there
+    uv = np.array([[150.5, 20.5], [180.5, 20.5], [180.5, 120.5], [150.5, 120.5]])  # right
+    centre = np.zeros(3)
+    X = np.array([[0, 0, 2.0], [0, 0, 2.0], [0, 0, 4.0], [0, 0, 4.0]])
+    depth = np.full((H, W), 2.2)  # 0.2 too far at the first two points, 1.8 short at the rest
+    e = heldout.view_errors(rendered, depth, real, uv, X, centre, scale=2.0)
+    assert e["psnr"] == pytest.approx(-10 * np.log10(0.01 / 2))
+    assert e["psnr_content"] == pytest.approx(100.0)  # the hull lies in the exact half
+    assert e["psnr_background"] < e["psnr"]
+    assert e["psnr_centre"] == pytest.approx(e["psnr"])  # the centre box is split evenly
+    assert e["depth_points"] == 4
+    assert e["depth_err_rel"] == pytest.approx(np.median([0.1, 0.1, 0.9, 0.9]))
+    masks = heldout.regions((H, W), uv)
+    assert masks["centre"].sum() == (H - 2 * (H // 4)) * (W - 2 * (W // 4))
+    assert 30 * 100 <= masks["content"].sum() <= 32 * 102  # the 30 x 100 px quadrilateral
+    assert not heldout.regions((H, W), uv[:2])["content"].any()
+
+
+def test_held_out_view_of_the_exact_room_has_exact_depth_at_the_points_it_sees():
+    """Points a fifth view shares with four mapping renders of the room, triangulated at the
+    true poses: each lies on its keypoint's ray at the caster's depth, so the caster, taken
+    as the NeRF, scores (near) zero depth error."""
+    room = AnalyticRenderer()
+    K = demo.intrinsics(demo.DemoConfig(width=W, height=H))
+    poses = demo.trajectory(np.random.default_rng(3), 30, phase=0.0, radius=0.6, height=1.25)
+    mapping, held = poses[:8:2], poses[1]
+    imgs = [
+        (room.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8) for R, c in mapping
+    ]
+    mapping = TrainingViews(imgs, [K] * 4, [R for R, _ in mapping], [c for _, c in mapping])
+    rgb = (room.render_image(K, *held, W, H)[0] * 255).round().astype(np.uint8)
+    config = classical.ClassicalConfig()
+    uv, X = heldout.seen_points(rgb, K, *held, mapping, 1.0, config)
+    assert len(uv) >= 10
+    # each point near its keypoint's ray at the caster's depth there (SIFT keypoints on
+    # 192 px images triangulate to a few per cent)
+    _, depth, _ = room.render_image(K, *held, W, H)
+    px = np.floor(uv).astype(int)
+    true = depth[px[:, 1], px[:, 0]]
+    rel = np.abs(np.linalg.norm(X - held[1], axis=1) - true) / true
+    assert np.median(rel) < 0.02 and rel.max() < 0.1
+    views = TrainingViews([rgb], [K], [held[0]], [held[1]], [0])
+    (e,) = heldout.evaluate(room, views, mapping, 1.0, config)
+    assert e["depth_points"] == len(uv)
+    assert e["depth_err_rel"] == pytest.approx(np.median(rel * true), rel=1e-6)
+    assert e["psnr"] > 40  # the caster against its own rounded image
+    s = heldout.summary([e, e])
+    assert s["depth_points"] == 2 * len(uv) and s["psnr"] == pytest.approx(e["psnr"])
