@@ -67,6 +67,10 @@ class NerfConfig:
     from the mapping images at their known poses (0: off)."""
     depth_rays: int = 256
     """Sparse-depth rays per step."""
+    opacity_weight: float = 0.0
+    """Weight of the mean accumulated opacity of the colour rays: where a pixel's colour is
+    as well explained by the black that an empty ray renders, it pushes the density away
+    (floaters in front of a dark backdrop; 0: off)."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

@@ -170,6 +170,8 @@ def fit(
         )
         if use_depth:
             loss = loss + config.depth_weight * depth_loss(out["t"][B:], out["weights"][B:], z)
+        if config.opacity_weight > 0:
+            loss = loss + config.opacity_weight * out["acc"][:B].mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
