@@ -30,11 +30,11 @@ SPHERE_NERF = nerf.NerfConfig(
 )
 
 
-def _cast(K, R, c, w, h):
+def _cast(K, R, c, w, h, background=BACKGROUND):
     """Nearest sphere hit per pixel: depth along the unit ray (inf: background), colours."""
     o, d = geo.pixel_rays(K, R, c, w, h)
     best = np.full(len(d), np.inf)
-    col = np.tile(BACKGROUND, (len(d), 1))
+    col = np.tile(background, (len(d), 1))
     for centre, r, colour in SPHERES:
         oc = o - centre
         b = (oc * d).sum(1)
@@ -46,22 +46,22 @@ def _cast(K, R, c, w, h):
     return best.reshape(h, w), col.reshape(h, w, 3)
 
 
-def sphere_image(K, R, c, w, h):
-    return (_cast(K, R, c, w, h)[1] * 255).round().astype(np.uint8)
+def sphere_image(K, R, c, w, h, background=BACKGROUND):
+    return (_cast(K, R, c, w, h, background)[1] * 255).round().astype(np.uint8)
 
 
 def sphere_depth(K, R, c, w, h):
     return _cast(K, R, c, w, h)[0]
 
 
-def ring_views(n, phase=0.0, w=32, h=24):
+def ring_views(n, phase=0.0, w=32, h=24, background=BACKGROUND):
     K = geo.intrinsics_matrix(30, 30, w / 2, h / 2)
     views = nerf.TrainingViews([], [], [], [], [])
     for i in range(n):
         a = 2 * np.pi * i / n + phase
         c = np.array([2.5 * np.cos(a), 2.5 * np.sin(a), 0.6 * np.sin(3 * a)])
         R = look_at(c, np.zeros(3))
-        views.images.append(sphere_image(K, R, c, w, h))
+        views.images.append(sphere_image(K, R, c, w, h, background))
         views.K.append(K)
         views.R_world_from_cam.append(R)
         views.centres.append(c)

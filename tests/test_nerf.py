@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from spheres import SPHERE_NERF, sphere_depth
+from spheres import SPHERE_NERF, ring_views, sphere_depth
 
 from nacr_core import geometry as geo
 from nacr_core import nerf
@@ -231,3 +231,18 @@ def test_masked_render_matches_the_full_render_on_the_mask(sphere_nerf):
     assert (part[2][~mask] == 0).all()
     none = model.render_image(K, R, c, 32, 24, mask=np.zeros((24, 32), bool))
     assert np.isnan(none[1]).all() and not none[2].any()
+
+
+def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
+    """The spheres on black, fitted with the opacity weight: in held-out views the rays that
+    miss every sphere accumulate almost no opacity. Without the weight they accumulated 0.96
+    at this budget (docs/EXPERIMENTS.md: Held-out NeRF error)."""
+    black = np.zeros(3)
+    train, test = ring_views(16, background=black), ring_views(4, phase=0.3, background=black)
+    cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01)
+    model, _ = nerf.fit(train, cfg, seed=0)
+    outside = []
+    for K, R, c in zip(test.K, test.R_world_from_cam, test.centres):
+        _, _, acc = model.render_image(K, R, c, 32, 24)
+        outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
+    assert np.concatenate(outside).mean() < 0.1

@@ -68,9 +68,10 @@ class NerfConfig:
     depth_rays: int = 256
     """Sparse-depth rays per step."""
     opacity_weight: float = 0.0
-    """Weight of the mean accumulated opacity of the colour rays: where a pixel's colour is
-    as well explained by the black that an empty ray renders, it pushes the density away
-    (floaters in front of a dark backdrop; 0: off)."""
+    """Weight of the mean accumulated opacity of the colour rays, in object-centric captures
+    (`normalisation` `object`) only: where a pixel's colour is as well explained by the
+    black that an empty ray renders, it pushes the density away (floaters in front of a
+    dark backdrop). A scene-centric capture's rays all end on content (0: off)."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 
