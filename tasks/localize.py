@@ -244,7 +244,7 @@ class RefinePoses(_Queries, RegressorSwitches, ArtifactTask):
 class EvaluateScene(RegressorSwitches, ArtifactTask):
     """Errors of CRR and CRR + NPR against the ground truth, metrics.json and report.html."""
 
-    CODE_VERSION = 4
+    CODE_VERSION = 5
 
     def requires(self):
         return {
@@ -256,7 +256,8 @@ class EvaluateScene(RegressorSwitches, ArtifactTask):
 
     def write_views(self, out_dir: Path, fs, test, npr_rot_deg) -> None:
         """The best, median and worst queries by NPR's rotation error: each query image
-        beside the NeRF's renders at its CRR and its CRR + NPR pose, at the query's size."""
+        beside the NeRF's renders at its CRR and its CRR + NPR pose, at the NeRF's
+        resolution."""
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         picks = tasks_report.ranked_views(dict(zip((fs.frame_ids[i] for i in test), npr_rot_deg)))
         poses = {
@@ -265,13 +266,12 @@ class EvaluateScene(RegressorSwitches, ArtifactTask):
         }
         images = {}
         for _, fid in picks:
-            i = fs.frame_ids.index(fid)
-            images[fid] = {"query": fs.image(i)}
+            query, K = fs.nerf_view(fs.frame_ids.index(fid))
+            h, w = query.shape[:2]
+            images[fid] = {"query": query}
             for name, p in poses.items():
                 if p[fid].R is not None:
-                    rgb, _, _ = model.render_image(
-                        fs.K_N33[i], p[fid].R, p[fid].centre, *fs.sizes_N2[i]
-                    )
+                    rgb, _, _ = model.render_image(K, p[fid].R, p[fid].centre, w, h)
                     images[fid][name] = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
         tasks_report.write_views(out_dir, picks, images)
 
