@@ -29,10 +29,8 @@ class SelectReferenceViews(ArtifactTask):
         return IngestScene(scene=self.scene, preset=self.preset)
 
     def config(self):
-        return {"references": self.preset_regressor().references}
-
-    def preset_regressor(self) -> regressor.RegressorConfig:
-        return presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
+        cfg = presets.resolve(self.preset_name, "regressor", regressor.RegressorConfig)
+        return {"references": cfg.references}
 
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))

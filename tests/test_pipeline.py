@@ -204,6 +204,10 @@ def test_stage1_steps_reach_stage_one_and_rekey_from_there(roots):
     for bad in (0, -5):
         with pytest.raises(ValueError, match=f"--stage1-steps {bad}: must be positive"):
             pipeline.TrainStage1(scene="demo", stage1_steps=bad).version()
+    with pytest.raises(ValueError, match="--mu -1.0: the rendering-loss weight"):
+        pipeline.TrainStage2(scene="demo", mu=-1.0).version()
+    with pytest.raises(ValueError, match="--synthetic-proportion -0.5: cannot be negative"):
+        pipeline.RenderViews(scene="demo", synthetic_proportion=-0.5).version()
 
 
 def test_synthetic_proportion_reaches_the_rendered_views(roots):
