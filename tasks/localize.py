@@ -254,22 +254,19 @@ class EvaluateScene(RegressorSwitches, ArtifactTask):
             "RefinePoses": self.clone(RefinePoses),
         }
 
-    def write_views(self, out_dir: Path, fs, test, npr_rot_deg) -> None:
+    def write_views(self, out_dir: Path, fs, test, npr_rot_deg, poses: dict) -> None:
         """The best, median and worst queries by NPR's rotation error: each query image
-        beside the NeRF's renders at its CRR and its CRR + NPR pose, at the NeRF's
-        resolution."""
+        beside the NeRF's renders at its CRR and its CRR + NPR pose (`poses`: method ->
+        `read_poses`), at the NeRF's resolution."""
         model = nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
         picks = tasks_report.ranked_views(dict(zip((fs.frame_ids[i] for i in test), npr_rot_deg)))
-        poses = {
-            m: read_poses(self.upstream_dir(s) / "poses.parquet")
-            for m, s in (("CRR", "LocalizeQueries"), ("CRR + NPR", "RefinePoses"))
-        }
         images = {}
         for _, fid in picks:
             query, K = fs.nerf_view(fs.frame_ids.index(fid))
             h, w = query.shape[:2]
             images[fid] = {"query": query}
-            for name, p in poses.items():
+            for m, p in poses.items():
+                name = report.METHODS[m]
                 if p[fid].R is not None:
                     rgb, _, _ = model.render_image(K, p[fid].R, p[fid].centre, w, h)
                     images[fid][name] = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
@@ -281,16 +278,16 @@ class EvaluateScene(RegressorSwitches, ArtifactTask):
         train, test = fs.select("train"), fs.select("test")
         scale = geo.scene_scale(fs.centres_N3[train])
         metric = bool(read_manifest(ing_dir / "manifest.json")["figures"].get("metric"))
-        errs, summary, statuses = {}, {}, {}
-        for method, stage in (("crr", "LocalizeQueries"), ("npr", "RefinePoses")):
-            poses = read_poses(self.upstream_dir(stage) / "poses.parquet")
-            errs[method], summary[method] = evaluate_poses(fs, poses, metric)
-            statuses[method] = [poses[f].status for f in errs[method].frame_ids]
+        errs, summary, statuses, poses = {}, {}, {}, {}
+        for method, stage in tasks_report.STAGE_OF.items():
+            poses[method] = p = read_poses(self.upstream_dir(stage) / "poses.parquet")
+            errs[method], summary[method] = evaluate_poses(fs, p, metric)
+            statuses[method] = [p[f].status for f in errs[method].frame_ids]
         cols = metrics.error_columns(errs, statuses, scale)
         dc.write_table(cols, dc.ERRORS, out_dir / "errors.parquet")
         summary["scene_scale"] = scale
         (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
-        self.write_views(out_dir, fs, test, errs["npr"].rot_deg)
+        self.write_views(out_dir, fs, test, errs["npr"].rot_deg, poses)
         upstream = {k: t.version() for k, t in self.upstream().items()}
         meta = {
             "date": dt.datetime.now(dt.UTC).date().isoformat(),

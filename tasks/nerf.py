@@ -56,7 +56,7 @@ class FitNerf(ArtifactTask):
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
         train, test = fs.select("train"), fs.select("test")
-        views = training_views(fs, train)
+        views, held_out = training_views(fs, train), training_views(fs, test)
         # scene content for the normalisation: SIFT points triangulated from the known poses
         # and for sparse depth supervision
         cmap = classical.build_map(
@@ -77,7 +77,7 @@ class FitNerf(ArtifactTask):
             cfg,
             self.torch_device,
             seed=seed_of(self.version()),
-            held_out=training_views(fs, test) if test else None,
+            held_out=held_out if test else None,
             normalised=(centre, scale),
             sparse_depth=sparse,
             checkpoint=self.checkpoint_path,
@@ -88,7 +88,7 @@ class FitNerf(ArtifactTask):
         held = heldout.summary(
             heldout.evaluate(
                 model,
-                training_views(fs, test),
+                held_out,
                 views,
                 geo.scene_scale(fs.centres_N3[train]),
                 self.triangulation(),

@@ -17,6 +17,7 @@ from nacr_core import report
 from .common import frames
 
 VIEWS = "views.json"
+STAGE_OF = {"crr": "LocalizeQueries", "npr": "RefinePoses"}  # where each method's poses are
 
 
 def ranked_views(errors: dict[str, float]) -> list[tuple[str, str]]:
@@ -80,14 +81,14 @@ def collect(
         q = rows[r["frame_id"]]
         m = r["method"]
         q.update({f"{m}_{k}": r[k] for k in ("status", "rot_deg", "trans", "trans_rel")})
-    estimates = {}
-    for m, stage in (("crr", "LocalizeQueries"), ("npr", "RefinePoses")):
-        poses = read_poses(ups[stage][0] / "poses.parquet")
-        estimates[m] = np.array(
-            [poses[f].centre if poses[f].centre is not None else [np.nan] * 3 for f in fids],
-            float,
+    poses = {m: read_poses(ups[st][0] / "poses.parquet") for m, st in STAGE_OF.items()}
+    estimates = {
+        m: np.array(
+            [p[f].centre if p[f].centre is not None else [np.nan] * 3 for f in fids], float
         ).reshape(-1, 3)
-    for f, p in read_poses(ups["RefinePoses"][0] / "poses.parquet").items():
+        for m, p in poses.items()
+    }
+    for f, p in poses["npr"].items():
         if f in rows:
             rows[f].update(
                 npr_anchors=p.row["anchors"], npr_inliers=p.row["inliers"], npr_note=p.row["note"]
