@@ -10,6 +10,7 @@ frame is not used as an anchor."""
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -153,14 +154,18 @@ class AnchorIndex:
     checks: np.ndarray
     flags: list[np.ndarray] = field(default_factory=list)
 
+    @functools.cached_property
+    def neighbours(self) -> geo.PoseNeighbours:
+        return geo.PoseNeighbours(self.R_N33, self.centres_N3, geo.scene_scale(self.centres_N3))
+
     @property
     def scale(self) -> float:
-        return geo.scene_scale(self.centres_N3)
+        return self.neighbours.scale
 
     def near(self, R_wfc_33, centre_3, count: int, retrieved=()) -> list[Anchor]:
         """The trusted anchors among the `count` frames nearest the estimate and the frames
         `retrieved` (indices from `retrieve`), nearest first, each once."""
-        idx = geo.nearest_poses(R_wfc_33, centre_3, self.R_N33, self.centres_N3, self.scale, count)
+        idx = self.neighbours.nearest(R_wfc_33, centre_3, count)
         idx = dict.fromkeys(int(j) for j in [*idx, *retrieved])
         return [self.frames[j] for j in idx if self.trusted[j]]
 
@@ -174,31 +179,33 @@ class AnchorIndex:
         return [int(j) for j in np.argsort(-votes, kind="stable")[: config.retrieval]]
 
 
-def _self_check(j, feats, R_N33, centres_N3, scale, anchor: Anchor, cameras, config):
+def _self_check(j, feats, R_N33, centres_N3, near, anchor: Anchor, cameras, config):
     """(rotation error deg, translation error over scale) of the pose that frame j's lifted
     keypoints give its nearest other frame, against that frame's known pose."""
-    k = int(geo.nearest_poses(R_N33[j], centres_N3[j], R_N33, centres_N3, scale, 2)[1])
+    k = int(near.nearest(R_N33[j], centres_N3[j], 2)[1])
     q_uv, q_X, _ = anchor_correspondences(feats[k], anchor, config)
     R, c, _, _ = solve(q_uv, q_X, *cameras[k], config)
     if R is None:
         return np.inf, np.inf
-    return geo.rotation_error_deg(R, R_N33[k]), geo.translation_error(c, centres_N3[k]) / scale
+    return geo.rotation_error_deg(R, R_N33[k]), geo.translation_error(c, centres_N3[k]) / near.scale
 
 
-def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, scale, config):
+def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
     """Frame j's anchor, its keypoints' flags (depth reliable, verified, triangulated) and its
-    self-check (rotation deg, translation over scale)."""
+    self-check (rotation deg, translation over scale); `near`: the frames' PoseNeighbours."""
     (uv, desc), (K, w, h), R, c = feats[j], cameras[j], R_N33[j], centres_N3[j]
     _, depth, acc = nerf.render_image(K, R, c, w, h, mask=keypoint_mask(uv, w, h))
     lifted, X_good = lift(uv, depth, acc, K, R, c, config)
     X = np.full((len(uv), 3), np.nan)
     X[lifted] = X_good
-    check = _self_check(j, feats, R_N33, centres_N3, scale, Anchor(uv, desc, X), cameras, config)
+    check = _self_check(j, feats, R_N33, centres_N3, near, Anchor(uv, desc, X), cameras, config)
     verified, moved = lifted.copy(), np.zeros(len(uv), bool)
     if config.anchor_verify_px > 0:
         count = 1 + max(1, config.anchor_verify_frames)  # the nearest is the frame itself
-        near = geo.nearest_poses(R, c, R_N33, centres_N3, scale, count)[1:]
-        views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in near]
+        views = [
+            (*feats[i], cameras[i][0], R_N33[i], centres_N3[i])
+            for i in near.nearest(R, c, count)[1:]
+        ]
         hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
         verified = confirmed(len(uv), hits)
         if config.anchor_triangulate > 0:
@@ -215,7 +222,7 @@ def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorI
     """The anchor index of mapping frames at poses R_N33 / centres_N3, whose RGB image and
     intrinsics `view(j)` gives, lifted by `nerf`'s depth; `config`: a RefineConfig (its
     INDEX_FIELDS). `progress(message)` hears of every tenth frame."""
-    n, scale = len(R_N33), geo.scene_scale(centres_N3)
+    n, near = len(R_N33), geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
     feats, cameras = [], []
     for j in range(n):
         img, K = view(j)
@@ -223,7 +230,7 @@ def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorI
         cameras.append((K, img.shape[1], img.shape[0]))
     frames, flags, checks, t0 = [], [], np.zeros((n, 2)), time.time()
     for j in range(n):
-        a, f, checks[j] = _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, scale, config)
+        a, f, checks[j] = _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config)
         frames.append(a)
         flags.append(f)
         if progress and ((j + 1) % 10 == 0 or j + 1 == n):

@@ -97,17 +97,17 @@ def audit_orientation(images, K_N33, R_N33, centres_N3, config: AuditConfig) -> 
     its telling pairs vote for."""
     n = len(images)
     feats = [features(im) for im in images]
-    scale = geo.scene_scale(centres_N3)
+    near = geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
     edges: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # (other frame, parity)
     votes: list[tuple[int, int]] = []  # (frame, orientation)
     done, pairs = set(), 0
     k = min(config.neighbours + 1, n)
     for a in range(n):
-        for b in map(int, geo.nearest_poses(R_N33[a], centres_N3[a], R_N33, centres_N3, scale, k)):
+        for b in map(int, near.nearest(R_N33[a], centres_N3[a], k)):
             if b == a or (min(a, b), max(a, b)) in done:
                 continue
             done.add((min(a, b), max(a, b)))
-            if np.linalg.norm(centres_N3[a] - centres_N3[b]) < config.min_baseline * scale:
+            if np.linalg.norm(centres_N3[a] - centres_N3[b]) < config.min_baseline * near.scale:
                 continue
             mt = ratio_pairs(feats[a][1], feats[b][1], 0.8)
             if len(mt) < config.min_matches:

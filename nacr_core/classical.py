@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import geometry as geo
 from .matching import features, pnp, ratio_pairs
@@ -65,9 +66,11 @@ class ClassicalMap:
 def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> ClassicalMap:
     feats = [sift(im) for im in images]
     pts, descs, owners, others, uvs, angles = [], [], [], [], [], []
+    tree = cKDTree(centres_N3)
+    k = min(config.neighbours + 1, len(images))
     for i in range(len(images)):
-        dist = np.linalg.norm(centres_N3 - centres_N3[i], axis=1)
-        for j in np.argsort(dist)[1 : config.neighbours + 1]:
+        near = np.atleast_1d(tree.query(centres_N3[i], k)[1])
+        for j in near[near != i][: config.neighbours]:
             if j < i:
                 continue  # each pair once
             mt = ratio_pairs(feats[i].desc_ND, feats[j].desc_ND, config.ratio)

@@ -339,6 +339,36 @@ def nearest_poses(R_wfc_33, centre_3, R_N33, centres_N3, scale: float, k: int) -
     return np.argsort(dist + np.arccos(cosang))[:k]
 
 
+class PoseNeighbours:
+    """`nearest_poses` over a fixed set of poses without scanning all of them: a k-d tree of
+    the centres finds the `4 k` nearest by centre alone; the k-th best of their distances
+    under the rule bounds the centre distance any nearer pose can have, so only the poses in
+    that ball are scored. The same indices as `nearest_poses` (up to exact ties), at a cost
+    that grows with the ball, not with the number of poses."""
+
+    def __init__(self, R_N33, centres_N3, scale: float):
+        from scipy.spatial import cKDTree
+
+        self.axes_N3 = np.asarray(R_N33)[:, :, 2]
+        self.centres_N3 = np.asarray(centres_N3, dtype=np.float64)
+        self.scale = max(float(scale), 1e-9)
+        self.tree = cKDTree(self.centres_N3)
+
+    def _score(self, idx, R_wfc_33, centre_3):
+        dist = np.linalg.norm(self.centres_N3[idx] - centre_3, axis=1) / self.scale
+        return dist + np.arccos(np.clip(self.axes_N3[idx] @ R_wfc_33[:, 2], -1, 1))
+
+    def nearest(self, R_wfc_33, centre_3, k: int) -> np.ndarray:
+        n = len(self.centres_N3)
+        k = min(k, n)
+        if k <= 0:
+            return np.zeros(0, int)
+        _, idx = self.tree.query(centre_3, min(4 * k, n))
+        bound = np.sort(self._score(np.atleast_1d(idx), R_wfc_33, centre_3))[k - 1]
+        ball = np.sort(self.tree.query_ball_point(centre_3, bound * self.scale * (1 + 1e-9)))
+        return ball[np.argsort(self._score(ball, R_wfc_33, centre_3))[:k]]
+
+
 def scene_scale(centres_N3: np.ndarray) -> float:
     """Median distance of camera centres from their centroid (the scale for relative errors)."""
     c = np.asarray(centres_N3, dtype=np.float64)

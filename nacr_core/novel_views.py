@@ -82,14 +82,17 @@ def sample_pose(rng: np.random.Generator, R_N33, centres_N3, b: PerturbationBoun
     return i, R, c
 
 
-def sample_between(rng: np.random.Generator, R_N33, centres_N3, config: NovelViewConfig):
+def sample_between(
+    rng: np.random.Generator, R_N33, centres_N3, config: NovelViewConfig, neighbours=None
+):
     """(source index, R_world_from_cam, centre) of one pose between neighbouring mapping
-    poses (NovelViewConfig.placement `between`)."""
+    poses (NovelViewConfig.placement `between`); `neighbours`: their PoseNeighbours, built
+    here where not given."""
+    if neighbours is None:
+        neighbours = geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
     i = int(rng.integers(len(R_N33)))
     k = max(1, min(config.neighbours, len(R_N33) - 1))
-    near = geo.nearest_poses(
-        R_N33[i], centres_N3[i], R_N33, centres_N3, geo.scene_scale(centres_N3), k + 1
-    )
+    near = neighbours.nearest(R_N33[i], centres_N3[i], k + 1)
     j = int(rng.choice(near[near != i][:k]))
     t = rng.uniform(0, 1)
     R = R_N33[i] @ geo.rotation_from_axis_angle(
@@ -139,9 +142,10 @@ def render_candidates(
         )
     b = bounds(R_N33, centres_N3, config)
     emb = model.appearance.weight.detach().cpu().numpy()
+    near = geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
     for _ in range(count):
         if config.placement == "between" and len(R_N33) > 1:
-            i, R, c = sample_between(rng, R_N33, centres_N3, config)
+            i, R, c = sample_between(rng, R_N33, centres_N3, config, near)
         else:
             i, R, c = sample_pose(rng, R_N33, centres_N3, b)
         code = sample_appearance(rng, emb, config)

@@ -106,3 +106,21 @@ def test_errors_closed_form():
     assert np.isclose(geo.translation_error([1, 2, 2], [0, 0, 0]), 3.0)
     pts = np.array([[1, 0, 0], [-1, 0, 0], [0, 2, 0], [0, -2, 0]], float)
     assert np.isclose(geo.scene_scale(pts), 1.5)
+
+
+def test_pose_neighbours_equal_the_nearest_poses_rule():
+    """The k-d tree search returns exactly the brute-force rule's indices, in its order, on
+    poses spread over a room and on poses that share one centre (only the angle decides)."""
+    rng = np.random.default_rng(3)
+    n = 400
+    R = np.array([geo.rotation_from_axis_angle(v) for v in rng.normal(size=(n, 3))])
+    for c in (rng.uniform(-2, 2, size=(n, 3)), np.zeros((n, 3))):
+        scale = geo.scene_scale(c) or 1.0
+        index = geo.PoseNeighbours(R, c, scale)
+        for q in range(40):
+            Rq = geo.rotation_from_axis_angle(rng.normal(size=3))
+            cq = rng.uniform(-2, 2, size=3)
+            for k in (1, 5, 30, n + 5):
+                want = geo.nearest_poses(Rq, cq, R, c, scale, k)
+                np.testing.assert_array_equal(index.nearest(Rq, cq, k), want)
+        np.testing.assert_array_equal(index.nearest(R[7], c[7], 3)[:1], [7])
