@@ -117,7 +117,7 @@ def test_pose_neighbours_equal_the_nearest_poses_rule():
     for c in (rng.uniform(-2, 2, size=(n, 3)), np.zeros((n, 3))):
         scale = geo.scene_scale(c) or 1.0
         index = geo.PoseNeighbours(R, c, scale)
-        for q in range(40):
+        for _ in range(40):
             Rq = geo.rotation_from_axis_angle(rng.normal(size=3))
             cq = rng.uniform(-2, 2, size=3)
             for k in (1, 5, 30, n + 5):
