@@ -16,14 +16,16 @@ PRESETS: dict[str, dict[str, dict]] = {
         "ingest": {"long_side": 128, "nerf_long_side": 384},
         "demo": {"width": 192, "height": 144},
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
-        # exactly such keypoints with this depth (Sparse depth); a small opacity weight
-        # clears floaters in front of an object's dark backdrop (Held-out NeRF error)
+        # exactly such keypoints with this depth (Sparse depth); a small opacity weight and
+        # a learned background colour clear floaters in front of an object's plain backdrop
+        # (Held-out NeRF error)
         "nerf": {
             "steps": 2500,
             "rays_per_batch": 768,
             "depth_rays": 512,
             "depth_weight": 1.0,
             "opacity_weight": 0.003,
+            "learned_background": True,
         },
         # novel views between neighbouring mapping poses, not turned away from the capture
         # as the paper's rule turns them (Scene coordinates, seed ensembles and views between

@@ -69,8 +69,8 @@ class FitNerf(ArtifactTask):
         content = cmap.points_N3
         cfg = self.config()
         centre, scale, kind = nerf.normalisation(fs.centres_N3[train], cfg, content)
-        if kind != "object":  # the opacity weight is for the backdrop around an object
-            cfg = dataclasses.replace(cfg, opacity_weight=0.0)
+        if kind != "object":  # both are for the backdrop around an object
+            cfg = dataclasses.replace(cfg, opacity_weight=0.0, learned_background=False)
         sparse = cmap.depth_observations(fs.centres_N3[train], cfg.depth_min_angle_deg)
         model, rows = nerf.fit(
             views,

@@ -246,3 +246,27 @@ def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
         _, _, acc = model.render_image(K, R, c, 32, 24)
         outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
     assert np.concatenate(outside).mean() < 0.1
+
+
+def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop(tmp_path):
+    """The spheres on white, fitted with the opacity weight and the learned background: the
+    background learns white, and in held-out views the rays that miss every sphere
+    accumulate little opacity. With the opacity weight alone (an empty ray renders black)
+    they accumulated 1.0 at this budget and the views rendered at 13.6 dB against 18.9 dB
+    (docs/EXPERIMENTS.md: Held-out NeRF error)."""
+    white = np.ones(3)
+    train, test = ring_views(16, background=white), ring_views(4, phase=0.3, background=white)
+    cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01, learned_background=True)
+    model, _ = nerf.fit(train, cfg, seed=0)
+    np.testing.assert_allclose(torch.sigmoid(model.background).detach().numpy(), 1, atol=0.02)
+    outside = []
+    for K, R, c in zip(test.K, test.R_world_from_cam, test.centres):
+        _, _, acc = model.render_image(K, R, c, 32, 24)
+        outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
+    assert np.concatenate(outside).mean() < 0.15
+    model.save(tmp_path / "nerf.pt")  # the colour is part of the saved model
+    again = nerf.SceneNerf.load(tmp_path / "nerf.pt")
+    K, R, c = test.K[0], test.R_world_from_cam[0], test.centres[0]
+    np.testing.assert_array_equal(
+        again.render_image(K, R, c, 32, 24)[0], model.render_image(K, R, c, 32, 24)[0]
+    )

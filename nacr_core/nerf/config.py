@@ -69,9 +69,15 @@ class NerfConfig:
     """Sparse-depth rays per step."""
     opacity_weight: float = 0.0
     """Weight of the mean accumulated opacity of the colour rays, in object-centric captures
-    (`normalisation` `object`) only: where a pixel's colour is as well explained by the
-    black that an empty ray renders, it pushes the density away (floaters in front of a
-    dark backdrop). A scene-centric capture's rays all end on content (0: off)."""
+    (`normalisation` `object`) only: where a pixel's colour is as well explained by what an
+    empty ray renders (black, or the `learned_background`), it pushes the density away
+    (floaters in front of a backdrop). A scene-centric capture's rays all end on content
+    (0: off)."""
+    learned_background: bool = False
+    """In object-centric captures only (as `opacity_weight`): what a ray's remaining
+    transmittance (1 - opacity) shows is one learned RGB colour instead of black, so that a
+    plain backdrop of any colour (a white sheet, a grey wall) is explained by empty space
+    rather than by floaters in front of the object."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

@@ -101,6 +101,14 @@ def psnr(a, b) -> float:
     return float(-10 * np.log10(max(mse, 1e-10)))
 
 
+def border_colour(images) -> torch.Tensor:
+    """The median RGB (in [0, 1]) of the images' outermost pixels: where a plain backdrop
+    shows, its colour, which the learned background starts from (an empty ray must show it
+    from the first step, or the density fills the space to show it instead)."""
+    rims = [np.concatenate([im[0], im[-1], im[:, 0], im[:, -1]]) for im in images]
+    return torch.as_tensor(np.median(np.concatenate(rims), 0) / 255.0, dtype=torch.float32)
+
+
 def fit(
     train: TrainingViews,
     config: NerfConfig,
@@ -123,6 +131,9 @@ def fit(
     centre, scale = normalised or normalisation(np.array(train.centres), config)[:2]
     (progress or log.info)(f"nerf: normalisation scale {scale:.4g}")
     model = SceneNerf(config, len(train.images), centre, scale).to(device)
+    if model.background is not None:
+        with torch.no_grad():
+            model.background.copy_(torch.logit(border_colour(train.images), eps=1e-3))
     rays = train.sampler()
     centre_t = torch.as_tensor(centre).float()
     eval_batch = None

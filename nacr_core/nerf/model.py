@@ -58,6 +58,8 @@ class SceneNerf(nn.Module):
         self.colour_mlp = _mlp(c.geo_features + 16 + c.appearance_dim, c.hidden, 3, layers=2)
         self.appearance = nn.Embedding(max(num_images, 1), c.appearance_dim)
         nn.init.normal_(self.appearance.weight, std=0.01)
+        # logits of the colour an empty ray ends on (grey at the start); absent: black
+        self.background = nn.Parameter(torch.zeros(3)) if c.learned_background else None
         self.proposals = nn.ModuleList(
             [
                 ProposalNet(c.proposal_levels, c.proposal_log2_table_size, r)
@@ -133,8 +135,11 @@ class SceneNerf(nn.Module):
         dens, rgb = self.field(o_R3[:, None] + mid[..., None] * d_R3[:, None], d_R3, app_RA)
         w = volume_weights(dens, t_RS1)
         acc = w.sum(-1)
+        rgb = (w[..., None] * rgb).sum(1)
+        if self.background is not None:
+            rgb = rgb + (1 - acc)[:, None] * torch.sigmoid(self.background).to(rgb.dtype)
         out = {
-            "rgb": (w[..., None] * rgb).sum(1),
+            "rgb": rgb,
             "acc": acc,
             "depth": median_depth(t_RS1, w),
             "weights": w,
