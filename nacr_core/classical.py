@@ -19,6 +19,11 @@ from .matching import features, pnp, ratio_pairs
 class ClassicalConfig:
     neighbours: int = 4
     """Mapping neighbours (by camera distance) each mapping image is matched with."""
+    min_baseline: float = 0.05
+    """Neighbours nearer than this fraction of the scene scale are passed over for the nearest
+    beyond it: their rays meet at too small an angle to triangulate, and as a capture gets
+    denser its nearest neighbours would all be such (a demo of 16 times the frames kept a
+    sixth of the points, docs/EXPERIMENTS.md: Scaling)."""
     ratio: float = 0.8
     """Lowe ratio test."""
     max_reproj_px: float = 2.0
@@ -63,14 +68,23 @@ class ClassicalMap:
         return img, uv, np.linalg.norm(X - centres_N3[img], axis=1)
 
 
+def _neighbours(tree, centre_3, k: int, r_min: float) -> np.ndarray:
+    """The k centres of `tree` nearest `centre_3` at a distance of at least r_min (and
+    above 0: never the frame itself), nearest first."""
+    close = len(tree.query_ball_point(centre_3, r_min)) if r_min > 0 else 1
+    m = min(close + k, tree.n)
+    dist, idx = (np.atleast_1d(a) for a in tree.query(centre_3, m))
+    keep = (dist >= r_min) & (dist > 0)
+    return idx[keep][:k]
+
+
 def build_map(images, K_N33, R_N33, centres_N3, config: ClassicalConfig) -> ClassicalMap:
     feats = [sift(im) for im in images]
     pts, descs, owners, others, uvs, angles = [], [], [], [], [], []
     tree = cKDTree(centres_N3)
-    k = min(config.neighbours + 1, len(images))
+    r_min = config.min_baseline * geo.scene_scale(centres_N3)
     for i in range(len(images)):
-        near = np.atleast_1d(tree.query(centres_N3[i], k)[1])
-        for j in near[near != i][: config.neighbours]:
+        for j in _neighbours(tree, centres_N3[i], config.neighbours, r_min):
             if j < i:
                 continue  # each pair once
             mt = ratio_pairs(feats[i].desc_ND, feats[j].desc_ND, config.ratio)

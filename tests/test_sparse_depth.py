@@ -108,3 +108,17 @@ def test_sparse_depth_improves_the_spheres_geometry(sphere_nerf):
     without = depth_error(nerf.fit(train, cfg, seed=0)[0])
     with_depth = depth_error(nerf.fit(train, cfg, seed=0, sparse_depth=sparse)[0])
     assert with_depth < 0.6 * without, (with_depth, without)
+
+
+def test_triangulation_pairs_skip_neighbours_nearer_than_the_minimum_baseline():
+    """Cameras 0.01 apart on a line: each is paired with the nearest ones at least r_min
+    away on either side (none nearer, never itself), and with its plain nearest at r_min 0."""
+    from scipy.spatial import cKDTree
+
+    centres = np.stack([np.arange(100) * 0.01, np.zeros(100), np.zeros(100)], 1)
+    tree = cKDTree(centres)
+    got = classical._neighbours(tree, centres[50], 4, 0.045)
+    assert sorted(got.tolist()) == [44, 45, 55, 56]
+    np.testing.assert_allclose(np.abs(got - 50)[:2], 5)  # nearest first
+    assert sorted(classical._neighbours(tree, centres[50], 2, 0.0).tolist()) == [49, 51]
+    assert sorted(classical._neighbours(tree, centres[0], 3, 0.045).tolist()) == [5, 6, 7]
