@@ -5,10 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from room import AnalyticRenderer
 from spheres import SPHERE_NERF, ring_views, sphere_depth
 
+from nacr_core import demo, nerf
 from nacr_core import geometry as geo
-from nacr_core import nerf
 from nacr_core.nerf import encoding as nerf_encoding
 from nacr_core.nerf import model as nerf_model
 
@@ -270,3 +271,29 @@ def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop
     np.testing.assert_array_equal(
         again.render_image(K, R, c, 32, 24)[0], model.render_image(K, R, c, 32, 24)[0]
     )
+
+
+def test_room_nerf_renders_held_out_views_above_a_psnr_floor():
+    """The demo room's NeRF at the test budget (24 exact 64 x 48 views along a loop, 400
+    steps) against the exact ray caster on 4 views between them: 18.4 dB on average when
+    the floor was set (15.9-21.2 dB a view), so 16.5 dB is the floor with a margin."""
+    room = AnalyticRenderer()
+    w, h = 64, 48
+    K = demo.intrinsics(demo.DemoConfig(width=w, height=h))
+
+    def views(n, phase):
+        poses = demo.trajectory(np.random.default_rng(3), n, phase=phase, radius=0.6, height=1.25)
+        imgs = [
+            (room.render_image(K, R, c, w, h)[0] * 255).round().astype(np.uint8) for R, c in poses
+        ]
+        return nerf.TrainingViews(
+            imgs, [K] * n, [R for R, _ in poses], [c for _, c in poses], list(range(n))
+        )
+
+    train, test = views(24, 0.0), views(4, 0.37)
+    model, _ = nerf.fit(train, SPHERE_NERF, seed=0)
+    psnrs = [
+        nerf.psnr(model.render_image(K, R, c, w, h)[0], img / 255.0)
+        for img, R, c in zip(test.images, test.R_world_from_cam, test.centres)
+    ]
+    assert np.mean(psnrs) > 16.5
