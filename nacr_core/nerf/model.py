@@ -58,7 +58,8 @@ class SceneNerf(nn.Module):
         self.colour_mlp = _mlp(c.geo_features + 16 + c.appearance_dim, c.hidden, 3, layers=2)
         self.appearance = nn.Embedding(max(num_images, 1), c.appearance_dim)
         nn.init.normal_(self.appearance.weight, std=0.01)
-        # logits of the colour an empty ray ends on (grey at the start); absent: black
+        # logits of the colour an empty ray ends on (`fit` starts it from the images' border
+        # colour); absent: black
         self.background = nn.Parameter(torch.zeros(3)) if c.learned_background else None
         self.proposals = nn.ModuleList(
             [
