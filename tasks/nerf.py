@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
+import time
 from pathlib import Path
 
 import cv2
@@ -18,6 +20,8 @@ from nacr_core.nerf import heldout
 from .base import ArtifactTask
 from .common import frames, last, seed_of, write_log
 from .ingest import IngestScene
+
+log = logging.getLogger("nacr")
 
 
 def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
@@ -184,12 +188,13 @@ class RenderViews(_NovelViewTask):
         n_train = len(frames(self.upstream_dir("IngestScene")).select("train"))
         count = int(round(self.config().synthetic_proportion * n_train))
         rng = np.random.default_rng(seed_of(self.version()))
-        views = []
+        views, t0, tenth = [], time.time(), max(1, count // 10)
         with torch.no_grad():
             for k, view in enumerate(self.candidates(count, rng)):
                 views.append((f"syn{k:05d}-a0", k, view))
-                if (k + 1) % 10 == 0:
+                if (k + 1) % tenth == 0 or k + 1 == count:
                     self.set_progress_percentage(100 * (k + 1) // max(count, 1))
+                    log.info(f"novel views: {k + 1}/{count} ({time.time() - t0:.0f} s)")
         _write_views(out_dir, views)
         return {"views": len(views)}
 
