@@ -156,7 +156,7 @@ class AnchorIndex:
 
     @functools.cached_property
     def neighbours(self) -> geo.PoseNeighbours:
-        return geo.PoseNeighbours(self.R_N33, self.centres_N3, geo.scene_scale(self.centres_N3))
+        return geo.PoseNeighbours(self.R_N33, self.centres_N3)
 
     @property
     def scale(self) -> float:
@@ -222,7 +222,7 @@ def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorI
     """The anchor index of mapping frames at poses R_N33 / centres_N3, whose RGB image and
     intrinsics `view(j)` gives, lifted by `nerf`'s depth; `config`: a RefineConfig (its
     INDEX_FIELDS). `progress(message)` hears of every tenth frame."""
-    n, near = len(R_N33), geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
+    n, near = len(R_N33), geo.PoseNeighbours(R_N33, centres_N3)
     feats, cameras = [], []
     for j in range(n):
         img, K = view(j)

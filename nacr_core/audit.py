@@ -97,7 +97,7 @@ def audit_orientation(images, K_N33, R_N33, centres_N3, config: AuditConfig) -> 
     its telling pairs vote for."""
     n = len(images)
     feats = [features(im) for im in images]
-    near = geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
+    near = geo.PoseNeighbours(R_N33, centres_N3)
     edges: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # (other frame, parity)
     votes: list[tuple[int, int]] = []  # (frame, orientation)
     done, pairs = set(), 0

@@ -344,13 +344,15 @@ class PoseNeighbours:
     the centres finds the `4 k` nearest by centre alone; the k-th best of their distances
     under the rule bounds the centre distance any nearer pose can have, so only the poses in
     that ball are scored. The same indices as `nearest_poses` (up to exact ties), at a cost
-    that grows with the ball, not with the number of poses."""
+    that grows with the ball, not with the number of poses. `scale`: the rule's, by default
+    the poses' own `scene_scale`."""
 
-    def __init__(self, R_N33, centres_N3, scale: float):
+    def __init__(self, R_N33, centres_N3, scale: float | None = None):
         from scipy.spatial import cKDTree
 
         self.axes_N3 = np.asarray(R_N33)[:, :, 2]
         self.centres_N3 = np.asarray(centres_N3, dtype=np.float64)
+        scale = scene_scale(self.centres_N3) if scale is None else scale
         self.scale = max(float(scale), 1e-9)
         self.tree = cKDTree(self.centres_N3)
 

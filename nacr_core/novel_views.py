@@ -89,7 +89,7 @@ def sample_between(
     poses (NovelViewConfig.placement `between`); `neighbours`: their PoseNeighbours, built
     here where not given."""
     if neighbours is None:
-        neighbours = geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
+        neighbours = geo.PoseNeighbours(R_N33, centres_N3)
     i = int(rng.integers(len(R_N33)))
     k = max(1, min(config.neighbours, len(R_N33) - 1))
     near = neighbours.nearest(R_N33[i], centres_N3[i], k + 1)
@@ -142,7 +142,7 @@ def render_candidates(
         )
     b = bounds(R_N33, centres_N3, config)
     emb = model.appearance.weight.detach().cpu().numpy()
-    near = geo.PoseNeighbours(R_N33, centres_N3, geo.scene_scale(centres_N3))
+    near = geo.PoseNeighbours(R_N33, centres_N3)
     for _ in range(count):
         if config.placement == "between" and len(R_N33) > 1:
             i, R, c = sample_between(rng, R_N33, centres_N3, config, near)

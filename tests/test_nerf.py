@@ -234,6 +234,15 @@ def test_masked_render_matches_the_full_render_on_the_mask(sphere_nerf):
     assert np.isnan(none[1]).all() and not none[2].any()
 
 
+def opacity_outside_the_spheres(model, views) -> float:
+    """Mean accumulated opacity of the rays of `views` (32 x 24) that miss every sphere."""
+    outside = []
+    for K, R, c in zip(views.K, views.R_world_from_cam, views.centres):
+        _, _, acc = model.render_image(K, R, c, 32, 24)
+        outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
+    return float(np.concatenate(outside).mean())
+
+
 def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
     """The spheres on black, fitted with the opacity weight: in held-out views the rays that
     miss every sphere accumulate almost no opacity. Without the weight they accumulated 0.96
@@ -242,11 +251,7 @@ def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
     train, test = ring_views(16, background=black), ring_views(4, phase=0.3, background=black)
     cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01)
     model, _ = nerf.fit(train, cfg, seed=0)
-    outside = []
-    for K, R, c in zip(test.K, test.R_world_from_cam, test.centres):
-        _, _, acc = model.render_image(K, R, c, 32, 24)
-        outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
-    assert np.concatenate(outside).mean() < 0.1
+    assert opacity_outside_the_spheres(model, test) < 0.1
 
 
 def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop(tmp_path):
@@ -260,11 +265,7 @@ def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop
     cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01, learned_background=True)
     model, _ = nerf.fit(train, cfg, seed=0)
     np.testing.assert_allclose(torch.sigmoid(model.background).detach().numpy(), 1, atol=0.02)
-    outside = []
-    for K, R, c in zip(test.K, test.R_world_from_cam, test.centres):
-        _, _, acc = model.render_image(K, R, c, 32, 24)
-        outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
-    assert np.concatenate(outside).mean() < 0.15
+    assert opacity_outside_the_spheres(model, test) < 0.15
     model.save(tmp_path / "nerf.pt")  # the colour is part of the saved model
     again = nerf.SceneNerf.load(tmp_path / "nerf.pt")
     K, R, c = test.K[0], test.R_world_from_cam[0], test.centres[0]
