@@ -18,9 +18,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
         # exactly such keypoints with this depth (Sparse depth); a small opacity weight and
         # a learned background colour clear floaters in front of an object's plain backdrop
-        # (Held-out NeRF error)
+        # (Held-out NeRF error); past 320 mapping images the steps grow with their square
+        # root (Scaling)
         "nerf": {
             "steps": 2500,
+            "steps_frames": 320,
             "rays_per_batch": 768,
             "depth_rays": 512,
             "depth_weight": 1.0,

@@ -568,7 +568,8 @@ class RayRegressor(nn.Module):
 
 def image_tensor(rgb_HW3: np.ndarray) -> torch.Tensor:
     """uint8 RGB -> float (3, H, W), normalised per channel to roughly zero mean."""
-    x = torch.as_tensor(rgb_HW3, dtype=torch.float32).permute(2, 0, 1) / 255.0
+    # a float copy, so that a read-only (memory-mapped) image converts without a warning
+    x = torch.from_numpy(np.asarray(rgb_HW3, dtype=np.float32)).permute(2, 0, 1) / 255.0
     return (x - 0.45) / 0.25
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -26,6 +27,7 @@ import torch.nn.functional as F
 
 from . import checkpoint as ckpt
 from . import geometry as geo
+from .imagestack import ImageStack
 from .regressor import RayRegressor, RegressorConfig, image_tensor
 
 log = logging.getLogger("nacr")
@@ -80,8 +82,8 @@ class TrainConfig:
 
 @dataclass
 class TrainingImages:
-    images: list[np.ndarray]
-    """RGB uint8 (H, W, 3)."""
+    images: Sequence[np.ndarray]
+    """RGB uint8 (H, W, 3): a list, or an `ImageStack`."""
     K: np.ndarray
     """(N, 3, 3) intrinsics."""
     R: np.ndarray
@@ -228,13 +230,14 @@ class Batch(NamedTuple):
     cached: tuple | None
 
 
-def draw_batch(sets, tens, cache, rng, device) -> Batch:
-    """Each set's `n` images for a step, drawn without replacement. `sets`: (images, n,
-    label) triples; `tens`/`cache`: each set's image tensors and frozen-block outputs."""
+def draw_batch(sets, cache, rng, device) -> Batch:
+    """Each set's `n` images for a step, drawn without replacement and made tensors only
+    then (the sets stay uint8). `sets`: (images, n, label) triples; `cache`: each set's
+    frozen-block outputs."""
     imgs, Ks, Rs, cs, labels, states = [], [], [], [], [], []
     for s, n, label in sets:
         for i in rng.choice(len(s.images), size=min(n, len(s.images)), replace=False):
-            imgs.append(tens[id(s)][i])
+            imgs.append(image_tensor(s.images[i]))
             if cache is not None:
                 states.append(cache[id(s)][i])
             Ks.append(s.K[i])
@@ -339,15 +342,15 @@ def train(
     sets = [(real, config.real_per_step, 1.0)]
     if synthetic is not None and len(synthetic.images) and config.synthetic_per_step:
         sets.append((synthetic, config.synthetic_per_step, 0.0))
-    tens = {id(s): [image_tensor(im) for im in s.images] for s, _, _ in sets}
     cache = None
     if cache_frozen and model.caches_frozen:
         with torch.no_grad():  # what the frozen blocks compute, once per image
             cache = {
-                k: [model.frozen_state(t[None].to(device)) for t in ts] for k, ts in tens.items()
+                id(s): [model.frozen_state(image_tensor(im)[None].to(device)) for im in s.images]
+                for s, _, _ in sets
             }
         (progress or log.info)(
-            f"cached the frozen blocks' output of {sum(map(len, tens.values()))} images"
+            f"cached the frozen blocks' output of {sum(map(len, cache.values()))} images"
         )
     rows, t0, start = [], time.time(), 1
     acc: dict[str, list[float]] = {}
@@ -357,7 +360,7 @@ def train(
         rows, acc, start = saved["rows"], saved["acc"], saved["step"] + 1
         (progress or log.info)(f"resuming training from step {saved['step']} ({checkpoint})")
     for step in range(start, config.steps + 1):
-        batch = draw_batch(sets, tens, cache, rng, device)
+        batch = draw_batch(sets, cache, rng, device)
         loss, terms = objective(model, batch, config, step, rng, nerf, len(sets) > 1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -386,8 +389,10 @@ def train(
 
 
 def images_from(frame_set, idx) -> TrainingImages:
+    """Frames `idx` of a FrameSet, their images decoded one at a time into an `ImageStack`
+    (memory-mapped from the system's temporary folder)."""
     return TrainingImages(
-        [frame_set.image(i) for i in idx],
+        ImageStack.write(frame_set.image(i) for i in idx),
         frame_set.K_N33[idx],
         frame_set.R_N33[idx],
         frame_set.centres_N3[idx],

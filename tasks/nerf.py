@@ -15,6 +15,7 @@ import torch
 import data_contracts as dc
 from nacr_core import classical, datasets, nerf, novel_views, presets, quality
 from nacr_core import geometry as geo
+from nacr_core.imagestack import ImageStack
 from nacr_core.nerf import heldout
 
 from .base import ArtifactTask
@@ -24,12 +25,24 @@ from .ingest import IngestScene
 log = logging.getLogger("nacr")
 
 
-def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
-    """Frames `idx` at the NeRF resolution (`FrameSet.nerf_view`)."""
-    views = [fs.nerf_view(i) for i in idx]
+def training_views(
+    fs: datasets.FrameSet, idx: list[int], scratch: Path | None = None
+) -> nerf.TrainingViews:
+    """Frames `idx` at the NeRF resolution (`FrameSet.nerf_view`), decoded one at a time
+    into an `ImageStack` mapped from a file in `scratch` (the system's temporary folder if
+    None)."""
+    K = []
+
+    def images():
+        for i in idx:
+            rgb, K_i = fs.nerf_view(i)
+            K.append(K_i)
+            yield rgb
+
+    stack = ImageStack.write(images(), scratch)
     return nerf.TrainingViews(
-        [rgb for rgb, _ in views],
-        [K for _, K in views],
+        stack,
+        K,
         [fs.R_N33[i] for i in idx],
         [fs.centres_N3[i] for i in idx],
         [int(fs.appearance_ids[i]) for i in idx],
@@ -37,7 +50,7 @@ def training_views(fs: datasets.FrameSet, idx: list[int]) -> nerf.TrainingViews:
 
 
 class FitNerf(ArtifactTask):
-    CODE_VERSION = 6
+    CODE_VERSION = 7
     resources = {"gpu": 1}
 
     def requires(self):
@@ -60,7 +73,8 @@ class FitNerf(ArtifactTask):
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
         train, test = fs.select("train"), fs.select("test")
-        views, held_out = training_views(fs, train), training_views(fs, test)
+        # the images mapped from a file beside the artifact, not held in memory
+        views, held_out = training_views(fs, train, out_dir), training_views(fs, test, out_dir)
         # scene content for the normalisation: SIFT points triangulated from the known poses
         # and for sparse depth supervision
         cmap = classical.build_map(
@@ -75,6 +89,7 @@ class FitNerf(ArtifactTask):
         centre, scale, kind = nerf.normalisation(fs.centres_N3[train], cfg, content)
         if kind != "object":  # both are for the backdrop around an object
             cfg = dataclasses.replace(cfg, opacity_weight=0.0, learned_background=False)
+        cfg = dataclasses.replace(cfg, steps=cfg.steps_for(len(train)))
         sparse = cmap.depth_observations(fs.centres_N3[train], cfg.depth_min_angle_deg)
         model, rows = nerf.fit(
             views,

@@ -61,3 +61,20 @@ def test_held_out_view_of_the_exact_room_has_exact_depth_at_the_points_it_sees()
     assert e["psnr"] > 40  # the caster against its own rounded image
     s = heldout.summary([e, e])
     assert s["depth_points"] == 2 * len(uv) and s["psnr"] == pytest.approx(e["psnr"])
+
+
+def test_reference_views_keep_the_sparse_depths_minimum_baseline():
+    """In a dense capture the nearest views at least min_baseline x scale away, nearest
+    first; with too few that far, the nearest of all."""
+    dist = np.array([0.01, 0.02, 0.03, 0.04, 0.06, 0.07, 0.08, 0.09, 0.5])
+    centres = np.stack([dist, np.zeros(9), np.zeros(9)], 1)
+    R = np.repeat(np.eye(3)[None], 9, 0)
+
+    def picked(min_baseline):
+        return list(
+            heldout.reference_views(np.eye(3), np.zeros(3), R, centres, 1.0, min_baseline, 4)
+        )
+
+    assert picked(0.05) == [4, 5, 6, 7]
+    assert picked(0.0) == [0, 1, 2, 3]
+    assert picked(0.3) == [0, 1, 2, 3]  # only one view that far

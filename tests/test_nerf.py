@@ -10,6 +10,7 @@ from spheres import SPHERE_NERF, ring_views, sphere_depth
 
 from nacr_core import demo, nerf
 from nacr_core import geometry as geo
+from nacr_core.imagestack import ImageStack
 from nacr_core.nerf import encoding as nerf_encoding
 from nacr_core.nerf import model as nerf_model
 
@@ -202,14 +203,17 @@ def test_normalisation_object_and_scene_centric():
     assert nerf.normalisation(cams, off, obj_centre + 0.1 * ball)[2] == "scene"
 
 
-def test_ray_sampler_matches_every_pixels_ray():
-    """Rays made when drawn equal the rays of every pixel of two views of different sizes."""
+@pytest.mark.parametrize("stacked", [False, True])
+def test_ray_sampler_matches_every_pixels_ray(stacked, tmp_path):
+    """Rays made when drawn equal the rays of every pixel of two views of different sizes,
+    whether the images are a list or a memory-mapped `ImageStack`."""
     rng = np.random.default_rng(1)
     Ks = [geo.intrinsics_matrix(30, 31, 8, 6), geo.intrinsics_matrix(40, 40, 10.5, 7.5)]
     Rs = [geo.rotation_from_axis_angle(rng.normal(size=3)) for _ in range(2)]
     cs = [rng.normal(size=3) for _ in range(2)]
     imgs = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in ((12, 16), (15, 21))]
-    views = nerf.TrainingViews(imgs, Ks, Rs, cs, [3, 7])
+    stack = ImageStack.write(iter(imgs), tmp_path) if stacked else imgs
+    views = nerf.TrainingViews(stack, Ks, Rs, cs, [3, 7])
     o, d, rgb, ids = views.sampler().rays(np.arange(12 * 16 + 15 * 21))
     for k, (lo, hi) in enumerate([(0, 192), (192, 192 + 315)]):
         h, w = imgs[k].shape[:2]
@@ -298,3 +302,9 @@ def test_room_nerf_renders_held_out_views_above_a_psnr_floor():
         for img, R, c in zip(test.images, test.R_world_from_cam, test.centres)
     ]
     assert np.mean(psnrs) > 16.5
+
+
+def test_steps_grow_with_the_square_root_of_the_images_past_steps_frames():
+    cfg = nerf.NerfConfig(steps=2500, steps_frames=320)
+    assert [cfg.steps_for(n) for n in (80, 320, 1280, 4000)] == [2500, 2500, 5000, 8839]
+    assert nerf.NerfConfig(steps=2500).steps_for(4000) == 2500  # steps_frames 0: fixed

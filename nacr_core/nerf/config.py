@@ -47,7 +47,10 @@ class NerfConfig:
     """Normalisation of object-centric captures (see `normalisation`): the cameras' radius
     about the content's centre (0 turns the object-centric case off)."""
     steps: int = 2000
-    """Optimisation steps."""
+    """Optimisation steps (for up to `steps_frames` mapping images; see `steps_for`)."""
+    steps_frames: int = 0
+    """Above this many mapping images the steps grow with the square root of the images
+    (`steps_for`); 0: fixed steps."""
     rays_per_batch: int = 1024
     """Rays per step."""
     lr: float = 1e-2
@@ -80,6 +83,15 @@ class NerfConfig:
     rather than by floaters in front of the object."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
+
+    def steps_for(self, images: int) -> int:
+        """The steps of a fit on `images` mapping images: `steps` up to `steps_frames`
+        images, then `steps` x sqrt(images / steps_frames). A capture that holds more
+        images of the same content needs more of its rays seen, but not in proportion: its
+        views overlap more as they grow."""
+        if self.steps_frames <= 0 or images <= self.steps_frames:
+            return self.steps
+        return int(round(self.steps * (images / self.steps_frames) ** 0.5))
 
 
 # ----------------------------------------------------------------------------- hash grid

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import checkpoint as ckpt
+from ..imagestack import ImageStack
 from .config import NerfConfig
 from .model import SceneNerf
 from .sampling import depth_loss, distortion_loss, interlevel_loss
@@ -46,8 +48,8 @@ def normalisation(
 class TrainingViews:
     """Images with their cameras, as the fitting loop consumes them."""
 
-    images: list[np.ndarray]
-    """RGB uint8 (H, W, 3) per view."""
+    images: Sequence[np.ndarray]
+    """RGB uint8 (H, W, 3) per view: a list, or an `ImageStack` (memory-mapped)."""
     K: list[np.ndarray]
     R_world_from_cam: list[np.ndarray]
     centres: list[np.ndarray]
@@ -59,14 +61,19 @@ class TrainingViews:
 
 class RaySampler:
     """Every pixel of the views as a ray, made when it is drawn: memory is the images' uint8
-    pixels (3 bytes a ray), not ~100 bytes of float origins, directions and colours."""
+    pixels (3 bytes a ray), not ~100 bytes of float origins, directions and colours. Views
+    whose images are an `ImageStack` are sampled from its memory-mapped pixels, uncopied."""
 
     def __init__(self, views: TrainingViews):
-        self.width = np.array([im.shape[1] for im in views.images])
-        counts = np.array([im.shape[0] * im.shape[1] for im in views.images])
-        self.starts = np.concatenate([[0], np.cumsum(counts)])
+        ims = views.images
+        self.width = np.array([im.shape[1] for im in ims])
+        if isinstance(ims, ImageStack):
+            self.starts, self.rgb = ims.starts, ims.pixels
+        else:
+            counts = np.array([im.shape[0] * im.shape[1] for im in ims])
+            self.starts = np.concatenate([[0], np.cumsum(counts)])
+            self.rgb = np.concatenate([im.reshape(-1, 3) for im in ims])
         self.n = int(self.starts[-1])
-        self.rgb = torch.as_tensor(np.concatenate([im.reshape(-1, 3) for im in views.images]))
         self.K_inv = np.linalg.inv(np.asarray(views.K, dtype=np.float64))
         self.R = np.asarray(views.R_world_from_cam, dtype=np.float64)
         self.c = np.asarray(views.centres, dtype=np.float64)
@@ -81,7 +88,7 @@ class RaySampler:
         local = pick - self.starts[img]
         w = self.width[img]
         o, d, ids = self.rays_at(img, np.stack([local % w + 0.5, local // w + 0.5], 1))
-        return o, d, self.rgb[torch.as_tensor(pick)].float() / 255.0, ids
+        return o, d, torch.from_numpy(self.rgb[pick]).float() / 255.0, ids
 
     def rays_at(self, img, uv_P2):
         """Rays through sub-pixel points `uv_P2` of views `img`: origins, unit directions,

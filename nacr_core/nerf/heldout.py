@@ -18,9 +18,9 @@ def seen_points(rgb, K_33, R_wfc_33, centre_3, mapping, scale: float, config, ne
     with its `near` nearest mapping views (`mapping`: a TrainingViews) as the NeRF's own
     sparse depth is (`classical.build_map` with `config`), kept where they reproject within
     the config's threshold in both views: the points this view shows, with their
-    keypoints."""
+    keypoints (`reference_views` picks the mapping views)."""
     R_N33, c_N3 = np.asarray(mapping.R_world_from_cam), np.asarray(mapping.centres)
-    idx = geo.nearest_poses(R_wfc_33, centre_3, R_N33, c_N3, scale, near)
+    idx = reference_views(R_wfc_33, centre_3, R_N33, c_N3, scale, config.min_baseline, near)
     cmap = classical.build_map(
         [rgb, *(mapping.images[i] for i in idx)],
         np.array([K_33, *(mapping.K[i] for i in idx)]),
@@ -32,6 +32,20 @@ def seen_points(rgb, K_33, R_wfc_33, centre_3, mapping, scale: float, config, ne
     side = np.where(cmap.image_of_point_N == 0, 0, 1)
     uv = cmap.uv_N22[np.arange(len(side)), side]
     return uv[mine].reshape(-1, 2), cmap.points_N3[mine].reshape(-1, 3)
+
+
+def reference_views(
+    R_wfc_33, centre_3, R_N33, centres_N3, scale: float, min_baseline: float, k: int
+) -> np.ndarray:
+    """The k poses nearest a view (`geometry.nearest_poses` at `scale`) among those at least
+    `min_baseline` x `scale` away, as the sparse depth pairs its frames: in a dense
+    capture the very nearest fix a point's depth poorly, and the reference would be noisier
+    than the NeRF it measures. Fewer than k that far: the k nearest of all."""
+    dist = np.linalg.norm(centres_N3 - centre_3, axis=1)
+    far = np.flatnonzero(dist >= min_baseline * scale)
+    if len(far) < k:
+        far = np.arange(len(centres_N3))
+    return far[geo.nearest_poses(R_wfc_33, centre_3, R_N33[far], centres_N3[far], scale, k)]
 
 
 def _psnr(a, b, mask) -> float | None:
