@@ -263,3 +263,24 @@ def test_metrics_separate_npr_queries_kept_unrefined():
     assert m["refined_only"]["queries"] == 2
     assert m["refined_only"]["median_trans"] == pytest.approx(0.015)
     assert m["refined_only"]["median_trans_rel"] == pytest.approx(0.015 / scale)
+
+
+def test_fitnerf_takes_the_steps_of_its_image_count_and_leaves_no_image_file(roots, monkeypatch):
+    """With `steps_frames` below the demo's mapping images, FitNerf runs (and reports) the
+    steps `NerfConfig.steps_for` gives, and its artifact holds only what it wrote."""
+    from nacr_core import presets
+
+    tiny = {
+        **presets.PRESETS["tiny"],
+        "nerf": {**presets.PRESETS["tiny"]["nerf"], "steps_frames": 5},
+    }
+    monkeypatch.setitem(presets.PRESETS, "tiny", tiny)
+    task = pipeline.FitNerf(scene="demo")
+    assert luigi.build([task], local_scheduler=True, log_level="WARNING")
+    train = len(frames(task.upstream_dir("IngestScene")).select("train"))
+    m = dc.read_manifest(task.artifact_dir / "manifest.json")
+    expected = round(tiny["nerf"]["steps"] * (train / 5) ** 0.5)
+    assert train > 5 and m["figures"]["steps"] == expected > tiny["nerf"]["steps"]
+    assert sorted(p.name for p in task.artifact_dir.iterdir()) == sorted(
+        ["manifest.json", "nerf.pt", "train_log.parquet"]
+    )
