@@ -271,4 +271,9 @@ class FilterViews(_NovelViewTask):
             "slots": len(rendered),
             "attempts": len(q["slot"]),
             "real_brisque_median": float(np.median(real)),
+            "kept_brisque_median": (
+                float(np.median([b for b, k in zip(q["brisque"], q["kept"]) if k]))
+                if kept
+                else None
+            ),
         }

@@ -65,6 +65,10 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
     q = dc.read_table(art / "demo/FilterViews/latest/quality.parquet", dc.QUALITY)
     kept = dc.read_table(art / "demo/FilterViews/latest/frames.parquet", dc.FRAMES)
     assert kept.num_rows == sum(q.column("kept").to_pylist())
+    fig = dc.read_manifest(art / "demo/FilterViews/latest/manifest.json")["figures"]
+    scores = [b for b, k in zip(q.column("brisque").to_pylist(), q.column("kept").to_pylist()) if k]
+    assert fig["kept_brisque_median"] == pytest.approx(np.median(scores))
+    assert fig["kept_brisque_median"] <= fig["threshold"]
     assert set(kept.column("split").to_pylist()) <= {"synthetic"}
     report = (task.artifact_dir / "report.html").read_text()
     frames = dc.read_table(art / "demo/IngestScene/latest/frames.parquet", dc.FRAMES)
