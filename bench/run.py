@@ -65,7 +65,11 @@ def roots(data_root: Path, artifact_root: Path, preset: str):
 
 
 def data_root_for(scene: str, out: Path) -> Path:
-    return out / "data" if scene == "demo" else SHARED
+    """The built-in demo (`demo`, `demo_xN`) is generated under <out>/data; the real scenes
+    are read from SHARED."""
+    from nacr_core import demo
+
+    return out / "data" if demo.factor_of(scene) else SHARED
 
 
 def _manifest(art: Path, scene: str, stage: str) -> dict:
@@ -244,10 +248,13 @@ def scene_parser(doc: str) -> argparse.ArgumentParser:
 
 
 def present(scenes: list[str]) -> list[str]:
-    """The scenes that can run here: the demo, and the real scenes found under SHARED."""
+    """The scenes that can run here: the demo (`demo_xN` too), and the real scenes found
+    under SHARED."""
+    from nacr_core import demo
+
     out = []
     for scene in scenes:
-        if scene == "demo" or (SHARED / scene).is_dir():
+        if demo.factor_of(scene) or (SHARED / scene).is_dir():
             out.append(scene)
         else:
             print(f"skipping {scene}: {SHARED / scene} is absent", file=sys.stderr)

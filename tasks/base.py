@@ -266,6 +266,7 @@ class ArtifactTask(SceneParams, luigi.Task):
                 "NACR_ARTIFACT_ROOT or luigi.cfg [nacr] artifact_root"
             ) from e
         started, t0 = dt.datetime.now(dt.UTC), time.time()
+        commit = source_commit()  # before the build: the code that runs it, not a later HEAD
         peak = PeakMemory()
         log.info(
             "%s[%s] %s: building into %s", self.get_task_family(), self.scene, self.version(), tmp
@@ -289,7 +290,7 @@ class ArtifactTask(SceneParams, luigi.Task):
                 "peak_rss_mb": peak.peak_mb,
                 "host": socket.gethostname(),
                 "machine": machine(self.torch_device),
-                "commit": source_commit(),
+                "commit": commit,
                 "packages": _package_versions(),
                 "figures": _jsonable(figures),
                 "work": dict(sorted(counts.items())),
@@ -451,7 +452,8 @@ def machine(device: str = "cpu") -> str:
 @functools.cache
 def source_commit() -> str:
     """The commit of the checkout this code runs from (suffixed "+changes" where tracked
-    files differ from it), or "unknown" outside a git checkout."""
+    files differ from it), or "unknown" outside a git checkout; read once a process, when
+    its first stage starts to build."""
     repo = Path(__file__).resolve().parents[1]
 
     def git(*args: str) -> str:

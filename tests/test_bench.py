@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -136,7 +137,9 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
 def test_benches_skip_absent_scenes_and_say_so(tmp_path, monkeypatch, capsys):
     (tmp_path / "fox").mkdir()
     monkeypatch.setattr(run, "SHARED", tmp_path)
-    assert run.present(["demo", "fox", "temple_ring"]) == ["demo", "fox"]
+    assert run.present(["demo", "fox", "temple_ring", "demo_x16"]) == ["demo", "fox", "demo_x16"]
+    assert run.data_root_for("demo_x16", Path("o")) == Path("o/data")
+    assert run.data_root_for("fox", Path("o")) == tmp_path
     assert (
         capsys.readouterr().err == f"skipping temple_ring: {tmp_path / 'temple_ring'} is absent\n"
     )
