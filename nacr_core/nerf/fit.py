@@ -66,13 +66,12 @@ class RaySampler:
 
     def __init__(self, views: TrainingViews):
         ims = views.images
-        self.width = np.array([im.shape[1] for im in ims])
-        if isinstance(ims, ImageStack):
-            self.starts, self.rgb = ims.starts, ims.pixels
-        else:
-            counts = np.array([im.shape[0] * im.shape[1] for im in ims])
-            self.starts = np.concatenate([[0], np.cumsum(counts)])
-            self.rgb = np.concatenate([im.reshape(-1, 3) for im in ims])
+        if not isinstance(ims, ImageStack):  # a list: its pixels copied into one array
+            ims = ImageStack(
+                np.concatenate([im.reshape(-1, 3) for im in ims]), [im.shape[:2] for im in ims]
+            )
+        self.starts, self.rgb = ims.starts, ims.pixels
+        self.width = np.array([w for _, w in ims.shapes])
         self.n = int(self.starts[-1])
         self.K_inv = np.linalg.inv(np.asarray(views.K, dtype=np.float64))
         self.R = np.asarray(views.R_world_from_cam, dtype=np.float64)
