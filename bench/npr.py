@@ -9,6 +9,12 @@ build time and size) and a table.
                         [--variant '{"anchor_verify_px": 0}' ...]
 
 A variant is a JSON object of RefineConfig fields over the preset's; none given: the preset.
+
+--more-queries N (demo scenes): also N queries that the scene lacks, rendered along a path of
+the query sequence's kind and lit as its queries (`demo.more_queries`), each refined from its
+true pose turned by --start-error DEG about a random axis and moved by FRAC of the scene
+scale in a random direction (default 5 0.1, about CRR's error on the demo): NPR's accuracy on
+more than the scene's 12 queries, apart from CRR's.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import luigi
 import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
-from nacr_core import anchors, metrics, nerf, presets, refine
+from nacr_core import anchors, demo, metrics, nerf, presets, refine
 from nacr_core import geometry as geo
 from tasks.anchors import read_index
 from tasks.common import frames
@@ -47,7 +53,11 @@ def index_size_mb(index_dir: Path) -> float:
     return sum(p.stat().st_size for p in index_dir.iterdir() if p.is_file()) / 2**20
 
 
-def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict) -> dict:
+def run_variant(
+    scene: str, dirs: dict[str, Path], preset: str, overrides: dict, more=None, start_error=()
+) -> dict:
+    """One variant's row; `more`: the demo scene's DemoConfig, to add `more_queries`' figures
+    (with `start_error`)."""
     fs = frames(dirs["IngestScene"])
     train, test = fs.select("train"), fs.select("test")
     model = nerf.SceneNerf.load(dirs["FitNerf"] / "nerf.pt")
@@ -77,13 +87,14 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
     secs = (time.time() - t0) / max(len(test), 1)
     fids = [fs.frame_ids[i] for i in test]
     err = metrics.pose_errors(fids, Rs, cs, fs.R_N33[test], fs.centres_N3[test])
-    summary = metrics.summarise(err, geo.scene_scale(fs.centres_N3[train]), False, secs)
+    scale = geo.scene_scale(fs.centres_N3[train])
+    summary = metrics.summarise(err, scale, False, secs)
     mean = {
         k: float(np.mean([s[k] for s in steps])) if steps else None
         for k in (*refine.STEPS, "renders")
     }
     inliers = float(np.median([s["inliers"] for s in steps])) if steps else None
-    return {
+    row = {
         "bench": "npr",
         "scene": scene,
         "variant": json.dumps(overrides, sort_keys=True),
@@ -97,17 +108,55 @@ def run_variant(scene: str, dirs: dict[str, Path], preset: str, overrides: dict)
         "median_inliers": inliers,
         **{f"{k}_s" if k != "renders" else k: v for k, v in mean.items()},
     }
+    if more is not None:
+        row.update(more_queries(more[0], scale, model, index, cfg, more[1], start_error))
+    return row
+
+
+def more_queries(config, scale, model, index, cfg, n: int, start_error, seed: int = 0) -> dict:
+    """NPR on n queries that the demo scene of `config` lacks (`demo.more_queries`), each from
+    its true pose turned by start_error[0] degrees about a random axis and moved by
+    start_error[1] x `scale`: medians, the share within 1 degree, the rotation quartiles."""
+    rng = np.random.default_rng(seed)
+    K = demo.intrinsics(config)
+    Rs, cs, R_gt, c_gt = [], [], [], []
+    for R, c, rgb in demo.more_queries(config, n, seed):
+        axis, move = rng.normal(size=3), rng.normal(size=3)
+        turn = geo.rotation_from_axis_angle(
+            axis / np.linalg.norm(axis) * np.deg2rad(start_error[0])
+        )
+        c0 = c + move / np.linalg.norm(move) * start_error[1] * scale
+        ref, start = refine.refine_query(model, index, rgb, K, turn @ R, c0, cfg)
+        none = refine.lost(ref, start)
+        Rs.append(None if none else ref.R_world_from_cam_33)
+        cs.append(None if none else ref.centre_3)
+        R_gt.append(R)
+        c_gt.append(c)
+    err = metrics.pose_errors(range(n), Rs, cs, np.array(R_gt), np.array(c_gt))
+    s = metrics.summarise(err, scale, False, 0.0)
+    rot = np.where(np.isfinite(err.rot_deg), err.rot_deg, np.inf)
+    return {
+        "more_queries": n,
+        "more_median_rot_deg": s["median_rot_deg"],
+        "more_median_trans_rel": s["median_trans_rel"],
+        "more_within_1deg": float(np.mean(rot <= 1.0)),
+        "more_rot_quartiles_deg": [round(float(np.percentile(rot, q)), 4) for q in (25, 75)],
+    }
 
 
 def main(argv=None) -> list[dict]:
     ap = scene_parser(__doc__)
     ap.add_argument("--variant", action="append", type=json.loads, default=None)
+    ap.add_argument("--more-queries", type=int, default=0, metavar="N")
+    ap.add_argument("--start-error", type=float, nargs=2, default=(5.0, 0.1))
     args = ap.parse_args(argv)
     rows = []
     for scene in present(args.scenes):
         dirs = map_dirs(scene, args.preset, args.out)
+        config = demo.config_of(data_root_for(scene, args.out) / scene)
+        more = (config, args.more_queries) if config and args.more_queries > 0 else None
         for overrides in args.variant or [{}]:
-            rows.append(run_variant(scene, dirs, args.preset, overrides))
+            rows.append(run_variant(scene, dirs, args.preset, overrides, more, args.start_error))
             print(json.dumps(rows[-1]), flush=True)
     keys = [
         "scene",
@@ -120,6 +169,8 @@ def main(argv=None) -> list[dict]:
         "median_inliers",
         "index_s",
     ]
+    if any("more_queries" in r for r in rows):
+        keys += ["more_median_rot_deg", "more_median_trans_rel", "more_within_1deg"]
     print("\n" + table(rows, keys))
     return rows
 

@@ -35,6 +35,7 @@ INDEX_FIELDS = (
     "anchor_max_trans_rel",
     "anchor_verify_px",
     "anchor_verify_frames",
+    "anchor_verify_baseline",
     "anchor_triangulate",
 )
 """The RefineConfig fields an index depends on (and its artifact version keys on)."""
@@ -201,11 +202,11 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
     check = _self_check(j, feats, R_N33, centres_N3, near, Anchor(uv, desc, X), cameras, config)
     verified, moved = lifted.copy(), np.zeros(len(uv), bool)
     if config.anchor_verify_px > 0:
-        count = 1 + max(1, config.anchor_verify_frames)  # the nearest is the frame itself
-        views = [
-            (*feats[i], cameras[i][0], R_N33[i], centres_N3[i])
-            for i in near.nearest(R, c, count)[1:]
-        ]
+        count = max(1, config.anchor_verify_frames)
+        depth_m = float(np.median(np.linalg.norm(X_good - c, axis=1))) if len(X_good) else 0.0
+        baseline = config.anchor_verify_baseline * depth_m
+        others = [i for i in near.nearest(R, c, count + 1, baseline) if i != j]
+        views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in others[:count]]
         hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
         verified = confirmed(len(uv), hits)
         if config.anchor_triangulate > 0:

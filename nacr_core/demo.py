@@ -169,6 +169,21 @@ def view(config: DemoConfig, R_wfc_33, centre_3, size_wh=None, gain_3=(1.0, 1.0,
     return cv2.resize(img, tuple(int(x) for x in size_wh), interpolation=cv2.INTER_AREA)
 
 
+def query_gain(config: DemoConfig) -> tuple[float, float, float]:
+    """The RGB gain of the query sequence's lighting."""
+    lc = config.lighting_change
+    return (1 - lc, 1 - lc / 2, 1 + lc / 2)
+
+
+def more_queries(config: DemoConfig, n: int, seed: int = 0):
+    """n (R_world_from_cam, centre, uint8 RGB) queries that the scene's files lack: along a
+    path of the query sequence's kind (a random stream of their own), lit as the queries, to
+    measure localisation on more than the scene's few (`bench.npr --more-queries`)."""
+    rng = np.random.default_rng([config.seed + 1, 1_000_003, seed])
+    path = trajectory(rng, n, phase=0.35 + rng.uniform(0, 2 * np.pi), radius=0.6, height=1.3)
+    return [(R, c, view(config, R, c, gain_3=query_gain(config))) for R, c in path]
+
+
 def config_of(root: Path) -> DemoConfig | None:
     """The config the demo scene under `root` was generated with (None: not a demo scene)."""
     f = Path(root) / "demo.json"
@@ -215,9 +230,8 @@ def _generate(root: Path, config: DemoConfig) -> None:
     if config.mapping_factor > 1:
         dense = np.random.default_rng([config.seed + 1, config.mapping_factor])
         paths = mapping(dense, config.frames_per_sequence * config.mapping_factor)
-    lc = config.lighting_change
     seqs = [("train", f"seq{i + 1}", p, (1.0, 1.0, 1.0)) for i, p in enumerate(paths)]
-    seqs.append(("test", "seq9", queries, (1 - lc, 1 - lc / 2, 1 + lc / 2)))
+    seqs.append(("test", "seq9", queries, query_gain(config)))
     tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:6]}")
     old = root.with_name(f".{root.name}.old-{uuid.uuid4().hex[:6]}")
     for split, _, _, _ in seqs:

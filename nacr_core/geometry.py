@@ -360,15 +360,28 @@ class PoseNeighbours:
         dist = np.linalg.norm(self.centres_N3[idx] - centre_3, axis=1) / self.scale
         return dist + np.arccos(np.clip(self.axes_N3[idx] @ R_wfc_33[:, 2], -1, 1))
 
-    def nearest(self, R_wfc_33, centre_3, k: int) -> np.ndarray:
+    def nearest(self, R_wfc_33, centre_3, k: int, min_distance: float = 0.0) -> np.ndarray:
+        """The k nearest poses under the rule; with `min_distance` (in the centres' units),
+        the k nearest among those whose centres lie at least that far from centre_3 (fewer
+        than k that far: the k nearest of all)."""
         n = len(self.centres_N3)
         k = min(k, n)
         if k <= 0:
             return np.zeros(0, int)
-        _, idx = self.tree.query(centre_3, min(4 * k, n))
-        bound = np.sort(self._score(np.atleast_1d(idx), R_wfc_33, centre_3))[k - 1]
+        inside = len(self.tree.query_ball_point(centre_3, min_distance)) if min_distance > 0 else 0
+        if n - inside < k:
+            min_distance, inside = 0.0, 0
+        _, idx = self.tree.query(centre_3, min(inside + 4 * k, n))
+        idx = self._beyond(np.atleast_1d(idx), centre_3, min_distance)
+        bound = np.sort(self._score(idx, R_wfc_33, centre_3))[k - 1]
         ball = np.sort(self.tree.query_ball_point(centre_3, bound * self.scale * (1 + 1e-9)))
+        ball = self._beyond(ball, centre_3, min_distance)
         return ball[np.argsort(self._score(ball, R_wfc_33, centre_3))[:k]]
+
+    def _beyond(self, idx, centre_3, min_distance: float) -> np.ndarray:
+        if min_distance <= 0:
+            return idx
+        return idx[np.linalg.norm(self.centres_N3[idx] - centre_3, axis=1) >= min_distance]
 
 
 def scene_scale(centres_N3: np.ndarray) -> float:

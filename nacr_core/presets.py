@@ -59,14 +59,18 @@ PRESETS: dict[str, dict[str, dict]] = {
         },
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (NPR threshold); anchor keypoints lifted
-        # only where a neighbouring mapping frame confirms the depth (Anchor verification);
-        # the 6 mapping frames nearest the estimate as anchors (NPR anchors); their verified
-        # keypoints triangulated where 1 px fixes the depth to 3% (Triangulated anchor points);
+        # only where one of 4 neighbouring mapping frames confirms the depth, the nearest at
+        # least a tenth of the anchor's depth away (Anchor verification, Verifying frames at
+        # a baseline); the 6 mapping frames nearest the estimate as anchors (NPR anchors);
+        # their verified keypoints triangulated where 1 px fixes the depth to 3% (Triangulated
+        # anchor points);
         # no render rounds, and retrieval only where the nearest anchors' joint PnP keeps
         # fewer than 100 inliers (Anchor index and render rounds)
         "refine": {
             "max_error_px": 1.0,
             "anchor_verify_px": 0.5,
+            "anchor_verify_frames": 4,
+            "anchor_verify_baseline": 0.1,
             "anchors": 6,
             "anchor_triangulate": 0.03,
             "iterations": 0,

@@ -87,6 +87,12 @@ class RefineConfig:
     (docs/EXPERIMENTS.md: Anchor verification)."""
     anchor_verify_frames: int = 2
     """Mapping frames that verify an anchor's keypoints (at least 1 is used)."""
+    anchor_verify_baseline: float = 0.0
+    """The verifying frames are the nearest whose centres lie at least this fraction of the
+    anchor's median keypoint depth from its centre (0: the nearest). In a dense capture the
+    nearest frames see a keypoint from almost the same place: half a pixel there admits
+    depth errors of several per cent, and no depth is triangulated
+    (docs/EXPERIMENTS.md: Verifying frames at a baseline)."""
     anchor_triangulate: float = 0.0
     """> 0: move each verified anchor keypoint along its ray to the depth that its matches in
     the verifying frames give at their known poses (`depth_along_rays`), where one pixel

@@ -71,9 +71,13 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     # bench.npr with the preset's settings on that map reproduces RefinePoses' figures (the
     # same NeRF, CRR poses and seeded PnP); a second variant runs beside it under its label
     variants = ["--variant", "{}", "--variant", json.dumps({"anchors": 0, "retrieval": 0})]
+    more = ["--more-queries", "3", "--start-error", "2", "0.02"]
     base, bare = npr.main(
-        ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", *variants]
+        ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", *variants, *more]
     )
+    # and NPR on 3 queries the scene lacks, from poses 2 degrees and 0.02 of the scale off
+    assert base["more_queries"] == 3 and 0 <= base["more_within_1deg"] <= 1
+    assert base["more_median_rot_deg"] >= 0 and base["more_median_trans_rel"] >= 0
     assert base["queries"] == bare["queries"] > 0
     assert base["median_rot_deg"] == scene["npr_median_rot_deg"]
     assert base["median_trans_rel"] == scene["npr_median_trans_rel"]

@@ -327,11 +327,25 @@ def test_demo_is_deterministic_and_pixels_show_the_hit_surface(tmp_path):
             t, surf = demo.cast(f.centre_3[None], d)
             colour = demo.surface_colour(f.centre_3 + t[:, None] * d, surf, cfg.seed)[0]
             if f.split == "test":
-                lc = cfg.lighting_change
-                colour = np.clip(colour * [1 - lc, 1 - lc / 2, 1 + lc / 2], 0, 1)
+                colour = np.clip(colour * np.array(demo.query_gain(cfg)), 0, 1)
             assert np.abs(img[v, u] / 255.0 - colour).max() <= 1 / 255 + 1e-9
     # the room is textured: neighbouring surfaces differ, images are not flat
     assert img.std() > 10
+
+
+def test_more_demo_queries_are_new_poses_rendered_exactly_and_lit_as_the_queries(tmp_path):
+    cfg = demo.DemoConfig(width=32, height=24, frames_per_sequence=3, query_frames=2)
+    scene = datasets.load_scene(demo.generate(tmp_path / "demo", cfg))
+    more = demo.more_queries(cfg, 4)
+    assert len(more) == 4
+    for (R, c, img), (R2, c2, img2) in zip(more, demo.more_queries(cfg, 4)):
+        assert np.array_equal(img, img2) and np.array_equal(R, R2) and np.array_equal(c, c2)
+        assert min(np.linalg.norm(f.centre_3 - c) for f in scene.frames) > 1e-6
+        d = geo.cam_directions(np.array([[10.5, 7.5]]), demo.intrinsics(cfg)) @ R.T
+        t, surf = demo.cast(c[None], d)
+        colour = demo.surface_colour(c + t[:, None] * d, surf, cfg.seed)[0]
+        colour = np.clip(colour * np.array(demo.query_gain(cfg)), 0, 1)
+        assert np.abs(img[7, 10] / 255.0 - colour).max() <= 1 / 255 + 1e-9
 
 
 def test_demo_with_another_config_is_regenerated(tmp_path):

@@ -124,3 +124,24 @@ def test_pose_neighbours_equal_the_nearest_poses_rule():
                 want = geo.nearest_poses(Rq, cq, R, c, scale, k)
                 np.testing.assert_array_equal(index.nearest(Rq, cq, k), want)
         np.testing.assert_array_equal(index.nearest(R[7], c[7], 3)[:1], [7])
+
+
+def test_pose_neighbours_beyond_a_distance_equal_the_rule_on_the_far_poses():
+    """With min_distance: the brute-force rule over the poses at least that far, in its
+    order; with fewer than k that far, the k nearest of all."""
+    rng = np.random.default_rng(4)
+    n = 400
+    R = np.array([geo.rotation_from_axis_angle(v) for v in rng.normal(size=(n, 3))])
+    c = rng.uniform(-2, 2, size=(n, 3))
+    scale = geo.scene_scale(c)
+    index = geo.PoseNeighbours(R, c, scale)
+    for _ in range(40):
+        Rq, cq = geo.rotation_from_axis_angle(rng.normal(size=3)), rng.uniform(-2, 2, size=3)
+        for d, k in ((0.5, 1), (1.0, 5), (2.0, 30)):
+            far = np.flatnonzero(np.linalg.norm(c - cq, axis=1) >= d)
+            want = far[geo.nearest_poses(Rq, cq, R[far], c[far], scale, k)]
+            got = index.nearest(Rq, cq, k, min_distance=d)
+            np.testing.assert_array_equal(got, want)
+            assert (np.linalg.norm(c[got] - cq, axis=1) >= d).all()
+    everything = index.nearest(R[0], c[0], 5, min_distance=100.0)
+    np.testing.assert_array_equal(everything, index.nearest(R[0], c[0], 5))

@@ -78,3 +78,28 @@ def test_reference_views_keep_the_sparse_depths_minimum_baseline():
     assert picked(0.05) == [4, 5, 6, 7]
     assert picked(0.0) == [0, 1, 2, 3]
     assert picked(0.3) == [0, 1, 2, 3]  # only one view that far
+
+
+def test_a_code_fitted_to_the_left_half_recovers_the_right_half_of_a_relit_view():
+    """A view rendered with an appearance code far from every mapping image's: with the mean
+    code its right half is off; with the code fitted to its left half it is (nearly) the
+    NeRF's own render again, so the figure leaves the lighting out and keeps the rest."""
+    torch = pytest.importorskip("torch")
+    from spheres import SPHERE_NERF
+
+    from nacr_core import geometry as geo
+    from nacr_core.nerf import SceneNerf
+
+    torch.manual_seed(0)
+    model = SceneNerf(SPHERE_NERF, 4)
+    with torch.no_grad():  # a field with colour, and a colour MLP that the code moves
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    K = geo.intrinsics_matrix(30.0, 30.0, 16.0, 12.0)
+    R, c = np.eye(3), np.array([0.0, 0.0, -2.5])
+    relit = torch.full((SPHERE_NERF.appearance_dim,), 1.5)
+    rgb = (model.render_image(K, R, c, 32, 24, relit)[0] * 255).round().astype(np.uint8)
+    mean = heldout.right_half_psnr(model, rgb, K, R, c)
+    fitted = heldout.fitted_code_psnr(model, TrainingViews([rgb], [K], [R], [c], [0]))
+    assert fitted > mean + 10 and fitted > 30, (mean, fitted)
+    assert heldout.fitted_code_psnr(model, TrainingViews([], [], [], [], [])) is None

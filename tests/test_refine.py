@@ -93,13 +93,13 @@ class FlatColour(AnalyticRenderer):
         return np.full_like(rgb, 0.5), depth, acc
 
 
-def anchor_scene(renderer_cls, **config):
-    """The demo room's mapping frames (real images: the exact renders) and their anchor index
-    with depth from `renderer_cls` (RefineConfig fields: `config`)."""
+def anchor_scene(renderer_cls, frames=24, **config):
+    """The demo room's `frames` mapping frames along one loop (real images: the exact renders)
+    and their anchor index with depth from `renderer_cls` (RefineConfig fields: `config`)."""
     cfg = demo.DemoConfig(width=192, height=144)
     K = demo.intrinsics(cfg)
     rng = np.random.default_rng(3)
-    mapping = demo.trajectory(rng, 24, phase=0.0, radius=0.6, height=1.3)
+    mapping = demo.trajectory(rng, frames, phase=0.0, radius=0.6, height=1.3)
     renderer = renderer_cls(cfg.seed)
     exact = AnalyticRenderer(cfg.seed)
     imgs = [
@@ -398,6 +398,29 @@ def test_triangulated_anchor_points_leave_the_nerf_depth_error_behind():
     assert np.median(err_tri) < 0.4 * np.median(err_nerf), (err_tri, err_nerf)
     P = geo.projection_matrix(K, *mapping[3])
     assert geo.reprojection_errors(P, tri.X_N3[kept], tri.uv_N2[kept])[0].max() < 1e-6
+
+
+def test_verifying_frames_at_a_baseline_catch_the_depth_error_of_a_dense_capture():
+    """A capture 4 times as dense as the demo's loop whose depth is 5% long on the lower half
+    of every image: verified by its nearest frames (a hundredth of the depth away, where 5%
+    moves a point by a tenth of a pixel) the anchors keep that half's points; verified by
+    frames at least a tenth of the depth away, they keep (nearly) only the exact half's."""
+    cfg = dict(frames=96, anchor_verify_px=0.5, anchor_verify_frames=4)
+    _, K, _, near, _ = anchor_scene(LowerHalfOff, **cfg)
+    far = anchor_scene(LowerHalfOff, anchor_verify_baseline=0.1, **cfg)[3]
+
+    def depth_errors(bank):
+        out = []
+        for a, R, c in zip(bank.frames, bank.R_N33, bank.centres_N3):
+            kept = np.isfinite(a.X_N3).all(1)
+            rays = geo.cam_directions(a.uv_N2[kept], K) @ R.T
+            t_true, _ = demo.cast(np.broadcast_to(c, rays.shape), rays)
+            out.append(np.linalg.norm(a.X_N3[kept] - c, axis=1) / t_true - 1)
+        return np.concatenate(out)
+
+    err_near, err_far = depth_errors(near), depth_errors(far)
+    assert np.mean(err_near > 0.04) > 0.3  # the wrong half confirmed by the nearest frames
+    assert len(err_far) > 5 * len(far.frames) and np.mean(err_far > 0.01) < 0.05, err_far
 
 
 def test_lift_closed_form_and_depth_edges():

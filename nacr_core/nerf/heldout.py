@@ -41,11 +41,8 @@ def reference_views(
     `min_baseline` x `scale` away, as the sparse depth pairs its frames: in a dense
     capture the very nearest fix a point's depth poorly, and the reference would be noisier
     than the NeRF it measures. Fewer than k that far: the k nearest of all."""
-    dist = np.linalg.norm(centres_N3 - centre_3, axis=1)
-    far = np.flatnonzero(dist >= min_baseline * scale)
-    if len(far) < k:
-        far = np.arange(len(centres_N3))
-    return far[geo.nearest_poses(R_wfc_33, centre_3, R_N33[far], centres_N3[far], scale, k)]
+    near = geo.PoseNeighbours(R_N33, centres_N3, scale)
+    return near.nearest(R_wfc_33, centre_3, k, min_baseline * scale)
 
 
 def _psnr(a, b, mask) -> float | None:
@@ -123,8 +120,9 @@ def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=60, rays=2048
     h, w = rgb.shape[:2]
     o, d = geo.pixel_rays(K_33, R_wfc_33, centre_3, w, h)
     left = (np.arange(h * w) % w) < w // 2
-    target = torch.as_tensor(rgb.reshape(-1, 3)[left] / 255.0, dtype=torch.float32)
-    o, d = (torch.as_tensor(a[left], dtype=torch.float32) for a in (o, d))
+    dev = model.appearance.weight.device
+    target = torch.as_tensor(rgb.reshape(-1, 3)[left] / 255.0, dtype=torch.float32, device=dev)
+    o, d = (torch.as_tensor(a[left], dtype=torch.float32, device=dev) for a in (o, d))
     code = model.appearance.weight.detach().mean(0).clone().requires_grad_(True)
     opt = torch.optim.Adam([code], lr=lr)
     gen = torch.Generator().manual_seed(0)
@@ -133,7 +131,7 @@ def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=60, rays=2048
         p.requires_grad_(False)
     try:
         for _ in range(steps):
-            pick = torch.randint(len(o), (min(rays, len(o)),), generator=gen)
+            pick = torch.randint(len(o), (min(rays, len(o)),), generator=gen).to(dev)
             out, _, _ = model.render(o[pick], d[pick], code.expand(len(pick), -1))
             loss = ((out - target[pick]) ** 2).mean()
             opt.zero_grad()
@@ -152,3 +150,15 @@ def right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code=None) -> float:
     right = np.zeros((h, w), bool)
     right[:, w // 2 :] = True
     return _psnr(out, rgb / 255.0, right)
+
+
+def fitted_code_psnr(model, views) -> float | None:
+    """The mean over `views` (a TrainingViews) of each view's right-half PSNR rendered with
+    an appearance code fitted to its left half (`appearance_on_half`): nerfstudio's
+    held-out figure, which leaves out lighting that no mapping image showed."""
+    out = []
+    for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres):
+        code = appearance_on_half(model, rgb, K, R, np.asarray(c))
+        out.append(right_half_psnr(model, rgb, K, R, np.asarray(c), code))
+    out = [v for v in out if v is not None]
+    return float(np.mean(out)) if out else None
