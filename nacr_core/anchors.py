@@ -202,11 +202,10 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
     check = _self_check(j, feats, R_N33, centres_N3, near, Anchor(uv, desc, X), cameras, config)
     verified, moved = lifted.copy(), np.zeros(len(uv), bool)
     if config.anchor_verify_px > 0:
-        count = max(1, config.anchor_verify_frames)
-        depth_m = float(np.median(np.linalg.norm(X_good - c, axis=1))) if len(X_good) else 0.0
-        baseline = config.anchor_verify_baseline * depth_m
-        others = [i for i in near.nearest(R, c, count + 1, baseline) if i != j]
-        views = [(*feats[i], cameras[i][0], R_N33[i], centres_N3[i]) for i in others[:count]]
+        views = [
+            (*feats[i], cameras[i][0], R_N33[i], centres_N3[i])
+            for i in _verifying_frames(j, X_good, R, c, near, config)
+        ]
         hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
         verified = confirmed(len(uv), hits)
         if config.anchor_triangulate > 0:
@@ -217,6 +216,27 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
             X[moved] = c + rays[moved] * t[moved, None]
         X[~verified] = np.nan
     return Anchor(uv, desc, X), np.stack([lifted, verified, moved], 1), check
+
+
+def _verifying_frames(j, X_M3, R_wfc_33, centre_3, near, config) -> list[int]:
+    """The `anchor_verify_frames` frames nearest frame j (at R_wfc_33, centre_3; X_M3: its
+    lifted points); where all of them lie closer than `anchor_verify_baseline` times the
+    points' median depth, the nearest beyond that distance instead."""
+    count = max(1, config.anchor_verify_frames)
+
+    def nearest(min_distance=0.0):
+        return [
+            int(i) for i in near.nearest(R_wfc_33, centre_3, count + 1, min_distance) if i != j
+        ][:count]
+
+    frames = nearest()
+    if config.anchor_verify_baseline <= 0 or not len(X_M3):
+        return frames
+    depth = float(np.median(np.linalg.norm(X_M3 - centre_3, axis=1)))
+    baseline = config.anchor_verify_baseline * depth
+    if np.all(np.linalg.norm(near.centres_N3[frames] - centre_3, axis=1) < baseline):
+        return nearest(baseline)
+    return frames
 
 
 def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorIndex:

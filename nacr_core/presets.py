@@ -59,9 +59,10 @@ PRESETS: dict[str, dict[str, dict]] = {
         },
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (NPR threshold); anchor keypoints lifted
-        # only where one of 4 neighbouring mapping frames confirms the depth, the nearest at
-        # least a tenth of the anchor's depth away (Anchor verification, Verifying frames at
-        # a baseline); the 6 mapping frames nearest the estimate as anchors (NPR anchors);
+        # only where one of the 4 nearest mapping frames confirms the depth, or where those
+        # lie within a tenth of the anchor's depth, one of the 4 nearest beyond it (Anchor
+        # verification, Verifying frames at a baseline); the 6 mapping frames nearest the
+        # estimate as anchors (NPR anchors);
         # their verified keypoints triangulated where 1 px fixes the depth to 3% (Triangulated
         # anchor points);
         # no render rounds, and retrieval only where the nearest anchors' joint PnP keeps

@@ -88,10 +88,11 @@ class RefineConfig:
     anchor_verify_frames: int = 2
     """Mapping frames that verify an anchor's keypoints (at least 1 is used)."""
     anchor_verify_baseline: float = 0.0
-    """The verifying frames are the nearest whose centres lie at least this fraction of the
-    anchor's median keypoint depth from its centre (0: the nearest). In a dense capture the
-    nearest frames see a keypoint from almost the same place: half a pixel there admits
-    depth errors of several per cent, and no depth is triangulated
+    """Where all of an anchor's `anchor_verify_frames` nearest frames lie closer to it than
+    this fraction of its median keypoint depth, the verifying frames are the nearest beyond
+    that instead (0: always the nearest; `cpu`: 0.1). In a capture that dense no verifying
+    frame sees a keypoint from far enough away: half a pixel there admits depth errors of
+    several per cent, and no depth is triangulated
     (docs/EXPERIMENTS.md: Verifying frames at a baseline)."""
     anchor_triangulate: float = 0.0
     """> 0: move each verified anchor keypoint along its ray to the depth that its matches in

@@ -28,7 +28,7 @@ class BuildAnchorIndex(ArtifactTask):
     verified and triangulated (`nacr_core.anchors`): anchor_frames.parquet,
     anchor_points.parquet and descriptors.npy."""
 
-    CODE_VERSION = 1
+    CODE_VERSION = 2
     resources = {"gpu": 1}
 
     def requires(self):

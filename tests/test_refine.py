@@ -403,11 +403,13 @@ def test_triangulated_anchor_points_leave_the_nerf_depth_error_behind():
 def test_verifying_frames_at_a_baseline_catch_the_depth_error_of_a_dense_capture():
     """A capture 4 times as dense as the demo's loop whose depth is 5% long on the lower half
     of every image: verified by its nearest frames (a hundredth of the depth away, where 5%
-    moves a point by a tenth of a pixel) the anchors keep that half's points; verified by
-    frames at least a tenth of the depth away, they keep (nearly) only the exact half's."""
-    cfg = dict(frames=96, anchor_verify_px=0.5, anchor_verify_frames=4)
+    moves a point by a tenth of a pixel) the anchors keep that half's points; where both
+    nearest lie within a fifth of the depth, verified by the nearest beyond it, they keep
+    (nearly) only the exact half's. On the loop at the demo's density, whose nearest frames
+    lie beyond a tenth of the depth, a tenth changes nothing."""
+    cfg = dict(frames=96, anchor_verify_px=0.5, anchor_verify_frames=2)
     _, K, _, near, _ = anchor_scene(LowerHalfOff, **cfg)
-    far = anchor_scene(LowerHalfOff, anchor_verify_baseline=0.1, **cfg)[3]
+    far = anchor_scene(LowerHalfOff, anchor_verify_baseline=0.2, **cfg)[3]
 
     def depth_errors(bank):
         out = []
@@ -421,6 +423,12 @@ def test_verifying_frames_at_a_baseline_catch_the_depth_error_of_a_dense_capture
     err_near, err_far = depth_errors(near), depth_errors(far)
     assert np.mean(err_near > 0.04) > 0.3  # the wrong half confirmed by the nearest frames
     assert len(err_far) > 5 * len(far.frames) and np.mean(err_far > 0.01) < 0.05, err_far
+    sparse = [
+        anchor_scene(LowerHalfOff, **{**cfg, "frames": 24, "anchor_verify_baseline": b})[3]
+        for b in (0.0, 0.1)
+    ]
+    for a, b in zip(*(bank.frames for bank in sparse)):
+        np.testing.assert_array_equal(a.X_N3, b.X_N3)
 
 
 def test_lift_closed_form_and_depth_edges():
