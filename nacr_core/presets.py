@@ -62,11 +62,10 @@ PRESETS: dict[str, dict[str, dict]] = {
         # only where one of the 4 nearest mapping frames confirms the depth, or where those
         # lie within a tenth of the anchor's depth, one of the 4 nearest beyond it (Anchor
         # verification, Verifying frames at a baseline); the 6 mapping frames nearest the
-        # estimate as anchors (NPR anchors);
-        # their verified keypoints triangulated where 1 px fixes the depth to 3% (Triangulated
-        # anchor points);
-        # no render rounds, and retrieval only where the nearest anchors' joint PnP keeps
-        # fewer than 100 inliers (Anchor index and render rounds)
+        # estimate as anchors (NPR anchors); their verified keypoints triangulated where 1 px
+        # fixes the depth to 3% (Triangulated anchor points); no render rounds, and retrieval
+        # only where the nearest anchors' joint PnP keeps fewer than 100 inliers (Anchor
+        # index and render rounds)
         "refine": {
             "max_error_px": 1.0,
             "anchor_verify_px": 0.5,
