@@ -111,7 +111,7 @@ def summary(per_view: list[dict]) -> dict:
     return out
 
 
-def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=60, rays=2048, lr=0.05):
+def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=30, rays=1024, lr=0.05):
     """An appearance code fitted to the left half of a view (the NeRF frozen; Adam on the
     code alone, from the mean code), as nerfstudio evaluates held-out views: the right half
     then measures the geometry and colour, not the lighting the NeRF never saw."""
@@ -146,9 +146,9 @@ def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=60, rays=2048
 def right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code=None) -> float:
     """PSNR of the view's right half rendered with `code` (None: the mean code)."""
     h, w = rgb.shape[:2]
-    out, _, _ = model.render_image(K_33, R_wfc_33, centre_3, w, h, code)
     right = np.zeros((h, w), bool)
     right[:, w // 2 :] = True
+    out, _, _ = model.render_image(K_33, R_wfc_33, centre_3, w, h, code, mask=right)
     return _psnr(out, rgb / 255.0, right)
 
 
