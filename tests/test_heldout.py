@@ -101,5 +101,5 @@ def test_a_code_fitted_to_the_left_half_recovers_the_right_half_of_a_relit_view(
     rgb = (model.render_image(K, R, c, 32, 24, relit)[0] * 255).round().astype(np.uint8)
     mean = heldout.right_half_psnr(model, rgb, K, R, c)
     fitted = heldout.fitted_code_psnr(model, TrainingViews([rgb], [K], [R], [c], [0]))
-    assert fitted > mean + 10 and fitted > 30, (mean, fitted)
+    assert fitted > mean + 15 and fitted > 25, (mean, fitted)
     assert heldout.fitted_code_psnr(model, TrainingViews([], [], [], [], [])) is None
