@@ -64,8 +64,7 @@ def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
             rgb, K = fs.nerf_view(i)
             pose = (K, fs.R_N33[i], fs.centres_N3[i])
             r["psnr_right_mean_code"] = heldout.right_half_psnr(model, rgb, *pose)
-            code = heldout.appearance_on_half(model, rgb, *pose)
-            r["psnr_right_fitted_code"] = heldout.right_half_psnr(model, rgb, *pose, code)
+            r["psnr_right_fitted_code"] = heldout.fitted_code_psnr(model, rgb, *pose)
     summary = {"scene": scene, "view": "all", **heldout.summary(per_view)}
     for k in ("psnr_right_mean_code", "psnr_right_fitted_code") if appearance else ():
         summary[k] = sum(r[k] for r in rows) / len(rows)

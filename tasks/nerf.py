@@ -115,7 +115,7 @@ class FitNerf(ArtifactTask):
         )
         return {
             "heldout_psnr": held["psnr"],
-            "heldout_psnr_fitted_code": heldout.fitted_code_psnr(model, held_out),
+            "heldout_psnr_fitted_code": heldout.mean_fitted_code_psnr(model, held_out),
             **{f"heldout_{k}": v for k, v in held.items() if k != "psnr"},
             "train_psnr": last(rows, "train_psnr"),
             "steps": cfg.steps,

@@ -152,13 +152,19 @@ def right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code=None) -> float:
     return _psnr(out, rgb / 255.0, right)
 
 
-def fitted_code_psnr(model, views) -> float | None:
-    """The mean over `views` (a TrainingViews) of each view's right-half PSNR rendered with
-    an appearance code fitted to its left half (`appearance_on_half`): nerfstudio's
-    held-out figure, which leaves out lighting that no mapping image showed."""
-    out = []
-    for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres):
-        code = appearance_on_half(model, rgb, K, R, np.asarray(c))
-        out.append(right_half_psnr(model, rgb, K, R, np.asarray(c), code))
+def fitted_code_psnr(model, rgb, K_33, R_wfc_33, centre_3) -> float | None:
+    """The view's right-half PSNR rendered with an appearance code fitted to its left half
+    (`appearance_on_half`): nerfstudio's held-out figure, which leaves out lighting that no
+    mapping image showed."""
+    code = appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3)
+    return right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code)
+
+
+def mean_fitted_code_psnr(model, views) -> float | None:
+    """`fitted_code_psnr` averaged over `views` (a TrainingViews); None without views."""
+    out = [
+        fitted_code_psnr(model, rgb, K, R, np.asarray(c))
+        for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres)
+    ]
     out = [v for v in out if v is not None]
     return float(np.mean(out)) if out else None
