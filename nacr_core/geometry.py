@@ -368,7 +368,11 @@ class PoseNeighbours:
         k = min(k, n)
         if k <= 0:
             return np.zeros(0, int)
-        inside = len(self.tree.query_ball_point(centre_3, min_distance)) if min_distance > 0 else 0
+        inside = (
+            int(self.tree.query_ball_point(centre_3, min_distance, return_length=True))
+            if min_distance > 0
+            else 0
+        )
         if n - inside < k:
             min_distance, inside = 0.0, 0
         _, idx = self.tree.query(centre_3, min(inside + 4 * k, n))
