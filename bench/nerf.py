@@ -5,16 +5,21 @@ rest and the centre against the border, and its depth at those points over the s
 <out>/artifacts/<scene>/FitNerf/latest, built where there is none.
 
     python -m bench.nerf [--scenes demo fox temple_ring] [--preset cpu] [--out bench-artifacts]
-                         [--appearance]
+                         [--appearance] [--fit '{"log2_table_size": 16}' ... [--seed N ...]]
 
 --appearance: also each view's right half with the mean appearance code and with a code
 fitted to its left half (`heldout.appearance_on_half`), which tells how much of the error is
 lighting the NeRF never saw.
+--fit: instead, for each variant (NerfConfig fields over the preset's) and each --seed
+(default 0), a NeRF fitted to the scene's ingest as FitNerf fits it (`tasks.nerf.fit_scene`),
+with FitNerf's held-out figures and the fit's seconds and peak memory; nothing is stored.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import time
 
 import luigi
 
@@ -22,8 +27,9 @@ from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import classical, nerf, presets
 from nacr_core import geometry as geo
 from nacr_core.nerf import heldout
+from tasks.base import PeakMemory
 from tasks.common import frames
-from tasks.nerf import training_views
+from tasks.nerf import fit_scene, training_views
 
 KEYS = [
     "scene",
@@ -71,17 +77,55 @@ def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
     return [*rows, summary]
 
 
+FIT_KEYS = ["scene", "variant", "seed", "steps", "fit_s", "peak_mb", "heldout_psnr"]
+FIT_KEYS += ["heldout_psnr_fitted_code", "heldout_depth_err_rel", "train_psnr"]
+
+
+def fit_variants(scene: str, preset: str, out, variants: list[dict], seeds: list[int]):
+    """A row per variant and seed: FitNerf's figures of a NeRF fitted with that config."""
+    import pipeline
+
+    art = out / "artifacts" / scene
+    with roots(data_root_for(scene, out), out / "artifacts", preset):
+        if not (art / "IngestScene" / "latest").is_dir():
+            assert luigi.build([pipeline.IngestScene(scene=scene)], local_scheduler=True)
+        fs = frames(art / "IngestScene" / "latest")
+        task = pipeline.FitNerf(scene=scene)
+        for variant in variants:
+            cfg = dataclasses.replace(task.config(), **variant)
+            for seed in seeds:
+                t0 = time.perf_counter()
+                with PeakMemory() as peak:
+                    _, _, figures = fit_scene(
+                        fs, cfg, task.triangulation(), task.torch_device, seed
+                    )
+                yield {
+                    "scene": scene,
+                    "variant": json.dumps(variant),
+                    "seed": seed,
+                    "fit_s": time.perf_counter() - t0,
+                    "peak_mb": peak.peak_mb,
+                    **figures,
+                }
+
+
 def main(argv=None) -> list[dict]:
     ap = scene_parser(__doc__)
     ap.add_argument("--appearance", action="store_true", help="fit codes on half images")
+    ap.add_argument("--fit", action="append", type=json.loads, default=None)
+    ap.add_argument("--seed", type=int, action="append", default=None, help="default: 0")
     args = ap.parse_args(argv)
     rows = []
     for scene in present(args.scenes):
-        for r in run(scene, args.preset, args.out, args.appearance):
+        if args.fit:
+            found = fit_variants(scene, args.preset, args.out, args.fit, args.seed or [0])
+        else:
+            found = run(scene, args.preset, args.out, args.appearance)
+        for r in found:
             rows.append(r)
             print(json.dumps(r), flush=True)
     extra = ["psnr_right_mean_code", "psnr_right_fitted_code"] if args.appearance else []
-    print("\n" + table(rows, KEYS + extra))
+    print("\n" + table(rows, FIT_KEYS if args.fit else KEYS + extra))
     return rows
 
 

@@ -72,57 +72,73 @@ class FitNerf(ArtifactTask):
 
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))
-        train, test = fs.select("train"), fs.select("test")
-        # the images mapped from a file beside the artifact, not held in memory
-        views, held_out = training_views(fs, train, out_dir), training_views(fs, test, out_dir)
-        # scene content for the normalisation: SIFT points triangulated from the known poses
-        # and for sparse depth supervision
-        cmap = classical.build_map(
-            views.images,
-            np.stack(views.K),
-            fs.R_N33[train],
-            fs.centres_N3[train],
+        model, rows, figures = fit_scene(
+            fs,
+            self.config(),
             self.triangulation(),
-        )
-        content = cmap.points_N3
-        cfg = self.config()
-        centre, scale, kind = nerf.normalisation(fs.centres_N3[train], cfg, content)
-        if kind != "object":  # both are for the backdrop around an object
-            cfg = dataclasses.replace(cfg, opacity_weight=0.0, learned_background=False)
-        cfg = dataclasses.replace(cfg, steps=cfg.steps_for(len(train)))
-        sparse = cmap.depth_observations(fs.centres_N3[train], cfg.depth_min_angle_deg)
-        model, rows = nerf.fit(
-            views,
-            cfg,
             self.torch_device,
-            seed=seed_of(self.version()),
-            held_out=held_out if test else None,
-            normalised=(centre, scale),
-            sparse_depth=sparse,
-            checkpoint=self.checkpoint_path,
+            seed_of(self.version()),
+            out_dir,
+            self.checkpoint_path,
         )
         model.save(out_dir / "nerf.pt")
         write_log(rows, out_dir / "train_log.parquet")
-        # held-out views: PSNR by region, and depth at the triangulated points they see
-        held = heldout.summary(
-            heldout.evaluate(
-                model,
-                held_out,
-                views,
-                geo.scene_scale(fs.centres_N3[train]),
-                self.triangulation(),
-            )
+        return figures
+
+
+def fit_scene(
+    fs: datasets.FrameSet,
+    cfg: nerf.NerfConfig,
+    triangulation: classical.ClassicalConfig,
+    device: str,
+    seed: int,
+    scratch: Path | None = None,
+    checkpoint: Path | None = None,
+):
+    """FitNerf's work on an ingested scene: the NeRF fitted to its mapping images with `cfg`
+    (the normalisation, its backdrop settings and its step count follow from the scene), and
+    the held-out figures FitNerf reports. (model, training log rows, figures)."""
+    train, test = fs.select("train"), fs.select("test")
+    # the images mapped from a file in `scratch`, not held in memory
+    views, held_out = training_views(fs, train, scratch), training_views(fs, test, scratch)
+    # scene content for the normalisation: SIFT points triangulated from the known poses
+    # and for sparse depth supervision
+    cmap = classical.build_map(
+        views.images, np.stack(views.K), fs.R_N33[train], fs.centres_N3[train], triangulation
+    )
+    content = cmap.points_N3
+    centre, scale, kind = nerf.normalisation(fs.centres_N3[train], cfg, content)
+    if kind != "object":  # both are for the backdrop around an object
+        cfg = dataclasses.replace(cfg, opacity_weight=0.0, learned_background=False)
+    cfg = dataclasses.replace(cfg, steps=cfg.steps_for(len(train)))
+    sparse = cmap.depth_observations(fs.centres_N3[train], cfg.depth_min_angle_deg)
+    model, rows = nerf.fit(
+        views,
+        cfg,
+        device,
+        seed=seed,
+        held_out=held_out if test else None,
+        normalised=(centre, scale),
+        sparse_depth=sparse,
+        checkpoint=checkpoint,
+    )
+    # held-out views: PSNR by region, and depth at the triangulated points they see
+    held = heldout.summary(
+        heldout.evaluate(
+            model, held_out, views, geo.scene_scale(fs.centres_N3[train]), triangulation
         )
-        return {
-            "heldout_psnr": held["psnr"],
-            "heldout_psnr_fitted_code": heldout.mean_fitted_code_psnr(model, held_out),
-            **{f"heldout_{k}": v for k, v in held.items() if k != "psnr"},
-            "train_psnr": last(rows, "train_psnr"),
-            "steps": cfg.steps,
-            "normalisation": kind,
-            "content_points": len(content),
-            "depth_keypoints": len(sparse[0]),
-        }
+    )
+    figures = {
+        "heldout_psnr": held["psnr"],
+        "heldout_psnr_fitted_code": heldout.mean_fitted_code_psnr(model, held_out),
+        **{f"heldout_{k}": v for k, v in held.items() if k != "psnr"},
+        "train_psnr": last(rows, "train_psnr"),
+        "steps": cfg.steps,
+        "normalisation": kind,
+        "content_points": len(content),
+        "depth_keypoints": len(sparse[0]),
+    }
+    return model, rows, figures
 
 
 def _write_views(out_dir: Path, views: list[tuple[str, int, novel_views.View]]) -> None:

@@ -68,6 +68,24 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     assert held[-1]["psnr"] == pytest.approx(scene["heldout_psnr"], rel=1e-6)
     assert held[-1]["depth_points"] == sum(r["depth_points"] for r in held[:-1])
 
+    # bench.nerf --fit with the preset's config and FitNerf's own seed fits FitNerf's NeRF
+    # again, so its figures are FitNerf's; another variant runs under its own label
+    import pipeline
+
+    with run.roots(tmp_path / "data", tmp_path / "artifacts", "tiny"):
+        nerf_seed = seed_of(pipeline.FitNerf(scene="demo").version())
+    fitted = run._manifest(tmp_path / "artifacts", "demo", "FitNerf")["figures"]
+    variants = ["--fit", "{}", "--fit", json.dumps({"steps": 7})]
+    again, fewer = nerf.main(
+        ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", *variants]
+        + ["--seed", str(nerf_seed)]
+    )
+    for k in ("heldout_psnr", "heldout_psnr_fitted_code", "heldout_depth_err_rel", "steps"):
+        assert again[k] == fitted[k], k
+    assert json.loads(fewer["variant"]) == {"steps": 7} and fewer["steps"] == 7
+    assert fewer["heldout_psnr"] != fitted["heldout_psnr"]
+    assert again["fit_s"] > 0 and again["peak_mb"] > 50
+
     # bench.npr with the preset's settings on that map reproduces RefinePoses' figures (the
     # same NeRF, CRR poses and seeded PnP); a second variant runs beside it under its label
     variants = ["--variant", "{}", "--variant", json.dumps({"anchors": 0, "retrieval": 0})]
@@ -90,8 +108,6 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
 
     # bench.fit: Stage 1 alone with the preset's settings and TrainStage1's own seed trains
     # the map's Stage 1 again, so its figures are those of TrainStage1's regressor
-    import pipeline
-
     with run.roots(tmp_path / "data", tmp_path / "artifacts", "tiny"):
         seed = seed_of(pipeline.TrainStage1(scene="demo").version())
     common = ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", "--frames", "5"]
