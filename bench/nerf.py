@@ -12,7 +12,8 @@ fitted to its left half (`heldout.appearance_on_half`), which tells how much of 
 lighting the NeRF never saw.
 --fit: instead, for each variant (NerfConfig fields over the preset's) and each --seed
 (default 0), a NeRF fitted to the scene's ingest as FitNerf fits it (`tasks.nerf.fit_scene`),
-with FitNerf's held-out figures and the fit's seconds and peak memory; nothing is stored.
+with FitNerf's held-out figures and the seconds and peak memory of the fit and those
+figures together; nothing is stored.
 """
 
 from __future__ import annotations
@@ -85,20 +86,18 @@ def fit_variants(scene: str, preset: str, out, variants: list[dict], seeds: list
     """A row per variant and seed: FitNerf's figures of a NeRF fitted with that config."""
     import pipeline
 
-    art = out / "artifacts" / scene
     with roots(data_root_for(scene, out), out / "artifacts", preset):
-        if not (art / "IngestScene" / "latest").is_dir():
-            assert luigi.build([pipeline.IngestScene(scene=scene)], local_scheduler=True)
-        fs = frames(art / "IngestScene" / "latest")
         task = pipeline.FitNerf(scene=scene)
+        if not luigi.build([task.requires()], local_scheduler=True, log_level="WARNING"):
+            raise RuntimeError(f"could not ingest {scene}")
+        fs = frames(task.upstream_dir("IngestScene"))
+        triangulation = task.triangulation()
         for variant in variants:
             cfg = dataclasses.replace(task.config(), **variant)
             for seed in seeds:
                 t0 = time.perf_counter()
                 with PeakMemory() as peak:
-                    _, _, figures = fit_scene(
-                        fs, cfg, task.triangulation(), task.torch_device, seed
-                    )
+                    _, _, figures = fit_scene(fs, cfg, triangulation, task.torch_device, seed)
                 yield {
                     "scene": scene,
                     "variant": json.dumps(variant),
