@@ -11,7 +11,7 @@ poses moved and turned by known amounts, and how much of the move and turn it fo
                         [--frames 30] [--stage TrainStage2]
                         [--train '{"steps": 5000}' ...] [--seed 0 ...]
                         [--regressor '{"backbone": "xfeat"}' ...]
-                        [--probe '{"move": 0.2, "turn": 0}' ...]
+                        [--probe '{"move": 0.2, "turn": 0}' ...] [--images nerf]
 
 With no --train: the map's regressor of --stage (under <out>, built where absent).
 Each --train variant (TrainConfig fields over the preset's stage1) trains Stage 1 alone from
@@ -19,7 +19,10 @@ the map's inputs with each --seed and each --regressor (RegressorConfig fields o
 preset's, e.g. another backbone), so that variants differ only in those fields. Each row
 gives the queries' medians and recalls at 2% / 2 deg and 5% / 5 deg, CRR seconds a query, the
 training time and the peak resident memory of this process. Prints JSON lines (per scene and
-variant) and a table.
+variant) and a table. `--images nerf` (with --train): the variants train and localize on the
+NeRF's copies of the images (384 px at `cpu`) instead of the working ones, with the kept novel
+views rendered again at that size (`at_nerf_resolution`); give the regressor the patch that
+keeps its token grid, e.g. `--regressor '{"backbone": "xfeat", "patch": 24}'` at 3x.
 """
 
 from __future__ import annotations
@@ -32,20 +35,29 @@ from pathlib import Path
 
 import luigi
 import numpy as np
+import torch
 
+import data_contracts as dc
 from bench.run import data_root_for, present, roots, scene_parser, table
-from nacr_core import demo, localize, metrics, presets, regressor, training
+from nacr_core import demo, localize, metrics, nerf, presets, regressor, training
 from nacr_core import geometry as geo
+from nacr_core.imagestack import ImageStack
 from tasks.base import PeakMemory
 
 
-def crr_summary(model, fs, idx, scale: float, config) -> dict:
-    """CRR over frames idx: `pose_summary` and the seconds a query (image read excluded)."""
+def working_view(fs, i):
+    """Frame i's working image and intrinsics."""
+    return fs.image(i), fs.K_N33[i]
+
+
+def crr_summary(model, fs, idx, scale: float, config, view=working_view) -> dict:
+    """CRR over frames idx (`view(fs, i)`: an image and its intrinsics): `pose_summary` and
+    the seconds a query (image read excluded)."""
     Rs, cs, seconds = [], [], 0.0
     for i in idx:
-        img = fs.image(i)
+        img, K = view(fs, i)
         t0 = time.perf_counter()
-        loc = localize.localize(model, img, fs.K_N33[i], scale, config, np.random.default_rng(0))
+        loc = localize.localize(model, img, K, scale, config, np.random.default_rng(0))
         seconds += time.perf_counter() - t0
         Rs.append(loc.R_world_from_cam_33)
         cs.append(loc.centre_3)
@@ -133,6 +145,38 @@ def probe_summary(
     }
 
 
+def at_nerf_resolution(stage1, fs, real, syn):
+    """The training images at the NeRF's resolution instead of the working one: the mapping
+    frames' second copies (`FrameSet.nerf_view`, as FitNerf reads them), and the kept novel
+    views rendered again at the same scale from their poses and appearance codes by the
+    map's NeRF. The regressor's patch must grow by that scale for the same token grid."""
+    import pipeline
+    from tasks.nerf import training_views
+
+    train = list(fs.select("train"))
+    copies = training_views(fs, train)
+    real = training.TrainingImages(copies.images, np.array(copies.K), real.R, real.centres)
+    if syn is None:
+        return real, None
+    (w, h), (h2, w2) = fs.sizes_N2[train[0]], real.images[0].shape[:2]
+    S = np.diag([w2 / w, h2 / h, 1.0])
+    K = S @ syn.K
+    views_dir = stage1.upstream_dir("FilterViews")
+    codes = dc.read_table(views_dir / "frames.parquet", dc.FRAMES).column("appearance_code")
+    nerf_model = nerf.SceneNerf.load(pipeline.FitNerf(scene=stage1.scene).artifact_dir / "nerf.pt")
+
+    def rendered():
+        for j, code in enumerate(codes.to_pylist()):
+            hj, wj = syn.images[j].shape[:2]
+            size = round(wj * S[0, 0]), round(hj * S[1, 1])
+            code = torch.as_tensor(code, dtype=torch.float32)
+            with torch.no_grad():
+                rgb = nerf_model.render_image(K[j], syn.R[j], syn.centres[j], *size, code)[0]
+            yield (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+
+    return real, training.TrainingImages(ImageStack.write(rendered()), K, syn.R, syn.centres)
+
+
 def run_scene(
     scene,
     preset,
@@ -143,6 +187,7 @@ def run_scene(
     stage: str,
     probes=(),
     regressors=({},),
+    images="working",
 ):
     import pipeline
 
@@ -153,6 +198,10 @@ def run_scene(
         if not luigi.build(wanted, local_scheduler=True, log_level="WARNING"):
             raise RuntimeError(f"could not build the map of {scene}")
         fs, real, syn = stage1.data()
+        view = working_view
+        if images == "nerf":
+            real, syn = at_nerf_resolution(stage1, fs, real, syn)
+            view = type(fs).nerf_view
         train, test = np.array(fs.select("train")), np.array(fs.select("test"))
         spread = train[np.linspace(0, len(train) - 1, min(n_frames, len(train))).astype(int)]
         scale = geo.scene_scale(fs.centres_N3[train])
@@ -194,9 +243,16 @@ def run_scene(
                 label = f"stage1 {json.dumps({**reg, **overrides}, sort_keys=True)} seed {seed}"
                 dir_err = [r["value"] for r in log if r["metric"] == "dir_err_deg"][-1]
             train_s = time.time() - t0
-            mapping = crr_summary(model, fs, spread, scale, cfg)
-            patch_err = training.centre_rays_error(model, training.images_from(fs, spread))
-            queries = crr_summary(model, fs, test, scale, cfg)
+            mapping = crr_summary(model, fs, spread, scale, cfg, view)
+            images_K = [view(fs, i) for i in spread]
+            evaluated = training.TrainingImages(
+                [im for im, _ in images_K],
+                np.array([K for _, K in images_K]),
+                fs.R_N33[spread],
+                fs.centres_N3[spread],
+            )
+            patch_err = training.centre_rays_error(model, evaluated)
+            queries = crr_summary(model, fs, test, scale, cfg, view)
             rows.append(
                 {
                     "bench": "fit",
@@ -250,7 +306,11 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--stage", default="TrainStage2", choices=["TrainStage1", "TrainStage2"])
     probe_help = 'demo only: e.g. \'{"move": 0.2, "turn": 0}\' (see probe_summary)'
     ap.add_argument("--probe", action="append", type=json.loads, default=[], help=probe_help)
+    images_help = "the regressor's images: the working ones, or the NeRF's copies (--train only)"
+    ap.add_argument("--images", choices=["working", "nerf"], default="working", help=images_help)
     args = ap.parse_args(argv)
+    if args.images == "nerf" and (args.train is None or args.probe):
+        ap.error("--images nerf trains Stage 1 variants (--train) and takes no --probe")
     rows = []
     for scene in present(args.scenes):
         rows += run_scene(
@@ -263,6 +323,7 @@ def main(argv=None) -> list[dict]:
             args.stage,
             args.probe,
             args.regressor or [{}],
+            args.images,
         )
     keys = [
         "scene",

@@ -49,7 +49,9 @@ class RegressorConfig:
     are then average-pooled back to the patch grid (XFeat was trained on images of about
     600 px; the regressor's are 128 px at `cpu`)."""
     patch: int = 8
-    """Patch size in pixels (the backbone's stride); 14 for DINOv2 backbones."""
+    """Patch size in pixels (the backbone's stride); 14 for DINOv2 backbones. `xfeat`: a
+    multiple of 8, its stride; each patch's descriptor is the mean over the 8 px cells it
+    covers (24 on 384 px images gives the token grid of 8 on 128 px ones)."""
     width: int = 96
     """Token dimension D."""
     mappers: int = 4
@@ -278,12 +280,13 @@ class XFeatBackbone(nn.Module):
 
     def __init__(self, config: RegressorConfig, state: dict | None = None):
         super().__init__()
-        if config.patch != 8:
+        if config.patch % 8:
             raise ValueError(
-                f"xfeat features have stride 8; the regressor has patch {config.patch}"
+                f"xfeat features have stride 8; the regressor's patch {config.patch} is not a "
+                "multiple of it"
             )
         self.net = xfeat_network(config.weights, state)
-        self.scale = config.feature_scale
+        self.scale, self.patch = config.feature_scale, config.patch
         self.n_freq = config.pos_frequencies
         D = config.width
         self.proj = nn.Linear(64, D)
@@ -315,13 +318,14 @@ class XFeatBackbone(nn.Module):
 
     @torch.no_grad()
     def descriptors(self, img_B3HW):
-        """L2-normalised XFeat descriptors on the patch grid, (B, 64, H/8, W/8)."""
+        """L2-normalised XFeat descriptors on the patch grid, (B, 64, H/patch, W/patch)."""
         x = img_B3HW
         if self.scale > 1:
             x = F.interpolate(x, scale_factor=self.scale, mode="bilinear", align_corners=False)
         f = F.normalize(self.net(x)[0], dim=1)
-        if self.scale > 1:
-            f = F.normalize(F.avg_pool2d(f, self.scale), dim=1)
+        pool = self.scale * self.patch // 8
+        if pool > 1:
+            f = F.normalize(F.avg_pool2d(f, pool), dim=1)
         return f
 
     def frozen_state(self, img_B3HW, ref_R3HW):
@@ -380,9 +384,10 @@ class XFeatBackbone(nn.Module):
         N, R = h * w, len(ref_R3HW)
         q_desc = f.flatten(2).transpose(1, 2)  # (B, N, C)
         r_desc = self._references(ref_R3HW).flatten(2).transpose(1, 2) if R else q_desc[:0]
-        uv = torch.as_tensor(geo.patch_centres(w * 8, h * 8, 8), dtype=f.dtype, device=f.device)
+        p = self.patch
+        uv = torch.as_tensor(geo.patch_centres(w * p, h * p, p), dtype=f.dtype, device=f.device)
         run = self._glue if self.cross_view == "lighterglue" else self._scratch
-        q, r = run(q_desc, r_desc, uv, (w * 8, h * 8))
+        q, r = run(q_desc, r_desc, uv, (w * p, h * p))
         q, r = self.norm(q), self.norm(r)
         tok, glob = q[:, 1:], q[:, 0]  # the camera token leads the query's tokens
         if self.global_pool:

@@ -153,6 +153,23 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
         assert 0 <= r["query_recall_2pct_2deg"] <= r["query_recall_5pct_5deg"] <= 1
         assert r["crr_s_per_query"] > 0 and r["train_s"] > 0 and r["train_peak_rss_mb"] > 50
 
+    # --images nerf: at `tiny` the NeRF's copies are the working images, and the kept novel
+    # views rendered again from their poses and codes are the stored ones, so Stage 1 on
+    # them trains the same regressor
+    with run.roots(tmp_path / "data", tmp_path / "artifacts", "tiny"):
+        stage1 = pipeline.TrainStage1(scene="demo")
+        fs, real, syn = stage1.data()
+        real_n, syn_n = fit.at_nerf_resolution(stage1, fs, real, syn)
+    assert len(syn_n.images) == len(syn.images) > 0
+    for a, b in [(real.images, real_n.images), (syn.images, syn_n.images)]:
+        assert all((x == y).all() for x, y in zip(a, b))
+    assert (syn_n.K == syn.K).all() and (real_n.K == real.K).all()
+    (working,), (at_nerf,) = (
+        fit.main([*common, "--train", '{"steps": 4}', *images])
+        for images in ([], ["--images", "nerf"])
+    )
+    assert [working[k] for k in figures] == [at_nerf[k] for k in figures]
+
 
 def test_benches_skip_absent_scenes_and_say_so(tmp_path, monkeypatch, capsys):
     (tmp_path / "fox").mkdir()

@@ -144,3 +144,25 @@ def test_a_saved_regressor_needs_not_the_weights_file_it_was_made_from(tmp_path)
     assert torch.equal(again.backbone.net.state_dict()[w], state[w])
     x = torch.randn(1, 3, 48, 64)
     assert torch.equal(model.predict(x)[0], again.predict(x)[0])
+
+
+def test_a_larger_patch_pools_the_8px_descriptors_it_covers():
+    model = _model(patch=24).eval()
+    x = torch.randn(1, 3, 72, 96)
+    with torch.no_grad():
+        cells = torch.nn.functional.normalize(model.backbone.net(x)[0], dim=1)  # (1, 64, 9, 12)
+    # each 24 px patch: the normalised mean of its 3 x 3 cells of 8 px, by explicit slicing
+    want = torch.stack(
+        [
+            torch.stack(
+                [cells[0, :, 3 * r : 3 * r + 3, 3 * c : 3 * c + 3].mean((1, 2)) for c in range(4)]
+            )
+            for r in range(3)
+        ]
+    )  # (3, 4, 64)
+    got = model.backbone.descriptors(x)[0].permute(1, 2, 0)
+    assert torch.allclose(got, torch.nn.functional.normalize(want, dim=-1), atol=1e-6)
+    feats, _, uv = model.features(x)
+    assert feats.shape[1] == 12 and uv[:2].tolist() == [[12.0, 12.0], [36.0, 12.0]]
+    with pytest.raises(ValueError, match="not a multiple"):
+        _model(patch=12)
