@@ -35,11 +35,10 @@ from pathlib import Path
 
 import luigi
 import numpy as np
-import torch
 
 import data_contracts as dc
 from bench.run import data_root_for, present, roots, scene_parser, table
-from nacr_core import demo, localize, metrics, nerf, presets, regressor, training
+from nacr_core import demo, localize, metrics, nerf, novel_views, presets, regressor, training
 from nacr_core import geometry as geo
 from nacr_core.imagestack import ImageStack
 from tasks.base import PeakMemory
@@ -169,10 +168,7 @@ def at_nerf_resolution(stage1, fs, real, syn):
         for j, code in enumerate(codes.to_pylist()):
             hj, wj = syn.images[j].shape[:2]
             size = round(wj * S[0, 0]), round(hj * S[1, 1])
-            code = torch.as_tensor(code, dtype=torch.float32)
-            with torch.no_grad():
-                rgb = nerf_model.render_image(K[j], syn.R[j], syn.centres[j], *size, code)[0]
-            yield (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+            yield novel_views.render_view(nerf_model, K[j], syn.R[j], syn.centres[j], *size, code)
 
     return real, training.TrainingImages(ImageStack.write(rendered()), K, syn.R, syn.centres)
 

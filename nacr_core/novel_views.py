@@ -150,10 +150,15 @@ def render_candidates(
             i, R, c = sample_pose(rng, R_N33, centres_N3, b)
         code = sample_appearance(rng, emb, config)
         w, h = (int(x) for x in sizes_N2[i])
-        rgb, _, _ = model.render_image(
-            K_N33[i], R, c, w, h, torch.as_tensor(code, dtype=torch.float32)
-        )
-        yield View(i, K_N33[i], R, c, code, (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8))
+        yield View(i, K_N33[i], R, c, code, render_view(model, K_N33[i], R, c, w, h, code))
+
+
+def render_view(model, K_33, R_33, centre_3, width: int, height: int, code) -> np.ndarray:
+    """The NeRF's image at a pose with an appearance code, RGB uint8 (H, W, 3)."""
+    code = torch.as_tensor(code, dtype=torch.float32)
+    with torch.no_grad():
+        rgb = model.render_image(K_33, R_33, centre_3, width, height, code)[0]
+    return (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
 
 
 def effective_threshold(config: QualityConfig, real_scores: list[float]) -> float:
