@@ -205,6 +205,14 @@ def run_scene(
         base = presets.resolve(preset, "stage1", training.TrainConfig)
         nearest = nearest_pose_summary(fs, train, test, scale)
         demo_config = demo.config_of(data_root_for(scene, out) / scene)
+        # the evaluated mapping images, read once for every run's CRR and patch errors
+        spread_views = {i: view(fs, i) for i in spread}
+        evaluated = training.TrainingImages(
+            [spread_views[i][0] for i in spread],
+            np.array([spread_views[i][1] for i in spread]),
+            fs.R_N33[spread],
+            fs.centres_N3[spread],
+        )
         if probes and demo_config is None:
             print(f"--probe: {scene} is not the demo room; no probes", file=sys.stderr)
         rows = []
@@ -239,14 +247,7 @@ def run_scene(
                 label = f"stage1 {json.dumps({**reg, **overrides}, sort_keys=True)} seed {seed}"
                 dir_err = [r["value"] for r in log if r["metric"] == "dir_err_deg"][-1]
             train_s = time.time() - t0
-            mapping = crr_summary(model, fs, spread, scale, cfg, view)
-            images_K = [view(fs, i) for i in spread]
-            evaluated = training.TrainingImages(
-                [im for im, _ in images_K],
-                np.array([K for _, K in images_K]),
-                fs.R_N33[spread],
-                fs.centres_N3[spread],
-            )
+            mapping = crr_summary(model, fs, spread, scale, cfg, lambda _, i: spread_views[i])
             patch_err = training.centre_rays_error(model, evaluated)
             queries = crr_summary(model, fs, test, scale, cfg, view)
             rows.append(

@@ -70,7 +70,7 @@ def run_variant(
         )
         index_s, index_mb = time.time() - t0, None
     else:
-        index = read_index(dirs["BuildAnchorIndex"])[0]
+        index = read_index(dirs["BuildAnchorIndex"])[0].prepare(cfg)
         manifest = json.loads((dirs["BuildAnchorIndex"] / "manifest.json").read_text())
         index_s, index_mb = manifest["duration_s"], index_size_mb(dirs["BuildAnchorIndex"])
     Rs, cs, steps, t0 = [], [], [], time.time()
@@ -141,6 +141,8 @@ def more_queries(config, scale, model, index, cfg, n: int, start_error, seed: in
         "more_median_trans_rel": s["median_trans_rel"],
         "more_within_1deg": float(np.mean(rot <= 1.0)),
         "more_rot_quartiles_deg": [round(float(np.percentile(rot, q)), 4) for q in (25, 75)],
+        # per query, None where NPR lost it: for medians over several runs' queries
+        "more_per_query_rot_deg": [round(float(r), 4) if r < np.inf else None for r in rot],
     }
 
 

@@ -171,13 +171,84 @@ class AnchorIndex:
         return [self.frames[j] for j in idx if self.trusted[j]]
 
     def retrieve(self, query_feats, config) -> list[int]:
-        """The `config.retrieval` frames with the most matches to the query's keypoints."""
+        """The `config.retrieval` frames with the most matches to the query's keypoints,
+        among the `config.retrieval_shortlist` frames whose bags of visual words are most
+        like the query's where the index holds more frames than that (all of them
+        otherwise): the matching then costs the same in a map of any size."""
         if config.retrieval <= 0:
             return []
+        candidates = np.arange(len(self.frames))
+        if 0 < config.retrieval_shortlist < len(self.frames):
+            words = self.words
+            similar = words.frames_NW @ words.bag(query_feats.desc)
+            candidates = np.sort(np.argsort(-similar, kind="stable")[: config.retrieval_shortlist])
         votes = np.array(
-            [len(match(query_feats, a.features, config, votes=True)) for a in self.frames]
+            [
+                len(match(query_feats, self.frames[j].features, config, votes=True))
+                for j in candidates
+            ]
         )
-        return [int(j) for j in np.argsort(-votes, kind="stable")[: config.retrieval]]
+        return [int(candidates[k]) for k in np.argsort(-votes, kind="stable")[: config.retrieval]]
+
+    @functools.cached_property
+    def words(self) -> VisualWords:
+        """The index's visual words (`VisualWords.of`), made on first use."""
+        return VisualWords.of([a.desc_ND for a in self.frames])
+
+    def prepare(self, config) -> AnchorIndex:
+        """Make now what `retrieve` needs under `config` (a large map's visual words: about
+        a second at 1,280 frames), so that no query's time includes it."""
+        if config.retrieval > 0 and 0 < config.retrieval_shortlist < len(self.frames):
+            self.words  # noqa: B018 (made and cached)
+        return self
+
+
+@dataclass
+class VisualWords:
+    """A vocabulary of descriptors (k-means centres, (W, D)), its words' inverse document
+    frequencies (W,), and each frame's bag of words (`bag`, (N, W))."""
+
+    centres_WD: np.ndarray
+    idf_W: np.ndarray
+    frames_NW: np.ndarray
+
+    @classmethod
+    def of(cls, descs, words: int = 256, sample: int = 20_000, iterations: int = 8, seed=0):
+        """The vocabulary of frames' descriptors (`descs`, one (N_j, D) array a frame): Lloyd's
+        k-means on a seeded sample of them, started from `words` of that sample."""
+        every = np.concatenate([d for d in descs if len(d)]).astype(np.float32)
+        rng = np.random.default_rng(seed)
+        x = every[rng.choice(len(every), min(sample, len(every)), replace=False)]
+        centres = x[rng.choice(len(x), min(words, len(x)), replace=False)].copy()
+        for _ in range(iterations):
+            label = nearest_centre(x, centres)
+            for w in np.unique(label):
+                centres[w] = x[label == w].mean(0)
+        counts = [np.bincount(nearest_centre(d, centres), minlength=len(centres)) for d in descs]
+        seen = np.array([np.count_nonzero(c) for c in np.array(counts).T])
+        idf = np.log(len(descs) / np.maximum(seen, 1)).astype(np.float32)
+        vocab = cls(centres, idf, np.zeros((0, len(centres)), np.float32))
+        vocab.frames_NW = np.array([vocab.weigh(c) for c in counts], np.float32)
+        return vocab
+
+    def weigh(self, counts_W) -> np.ndarray:
+        """Word counts as a unit tf-idf vector."""
+        v = counts_W * self.idf_W
+        return v / max(float(np.linalg.norm(v)), 1e-12)
+
+    def bag(self, desc_ND) -> np.ndarray:
+        """Descriptors' unit tf-idf bag of words (W,)."""
+        if not len(desc_ND):
+            return np.zeros(len(self.centres_WD), np.float32)
+        label = nearest_centre(desc_ND, self.centres_WD)
+        return self.weigh(np.bincount(label, minlength=len(self.centres_WD)))
+
+
+def nearest_centre(x_ND, centres_WD) -> np.ndarray:
+    """(N,) index of each row's nearest centre (Euclidean)."""
+    x = np.asarray(x_ND, np.float32)
+    d = (centres_WD**2).sum(1)[None] - 2 * x @ centres_WD.T
+    return np.argmin(d, axis=1)
 
 
 def _self_check(j, feats, R_N33, centres_N3, near, anchor: Anchor, cameras, config):

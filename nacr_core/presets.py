@@ -65,7 +65,8 @@ PRESETS: dict[str, dict[str, dict]] = {
         # estimate as anchors (NPR anchors); their verified keypoints triangulated where 1 px
         # fixes the depth to 3% (Triangulated anchor points); no render rounds, and retrieval
         # only where the nearest anchors' joint PnP keeps fewer than 100 inliers (Anchor
-        # index and render rounds)
+        # index and render rounds), among the 128 frames most like the query by their bags of
+        # visual words (Scaling)
         "refine": {
             "max_error_px": 1.0,
             "anchor_verify_px": 0.5,
@@ -75,6 +76,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             "anchor_triangulate": 0.03,
             "iterations": 0,
             "retrieve_below": 100,
+            "retrieval_shortlist": 128,
         },
     },
     "paper": {

@@ -65,6 +65,11 @@ class RefineConfig:
     """Mapping frames with the most matches to the query, matched as anchors too (0:
     off): they hold where the estimate is too far off for its nearest frames to see what the
     query sees (a CRR pose turned around)."""
+    retrieval_shortlist: int = 0
+    """Retrieval matches only the frames whose bags of visual words are most like the
+    query's, this many, where the map holds more (0: every frame; `cpu`: 256): a map of
+    thousands of frames then costs a retrieval what one of a few hundred does
+    (docs/EXPERIMENTS.md: Scaling)."""
     retrieve_below: int = 1_000_000
     """Retrieval's frames are matched only where the joint PnP of the frames nearest the
     estimate has fewer inliers than this (the default: always; `cpu`: 100); a query whose

@@ -194,6 +194,7 @@ class RefinePoses(_Queries, RegressorSwitches, ArtifactTask):
         crr = read_poses(self.upstream_dir("LocalizeQueries") / "poses.parquet")
         index_dir = self.upstream_dir("BuildAnchorIndex")
         (index, map_ids), cfg = read_index(index_dir), self.config()
+        index.prepare(cfg)
         rows, npr_s = [], []
         for i in queries:
             fid, (query, K) = qs.frame_ids[i], qs.nerf_view(i)

@@ -195,3 +195,44 @@ def test_retrieval_runs_only_where_the_nearest_anchors_are_weak():
     ref, _ = refine.refine_query(renderer, turned, query, K, R1, np.array([-c[0], -c[1], c[2]]), rc)
     assert turned.calls == 1 and ref.refined, ref.note
     assert geo.rotation_error_deg(ref.R_world_from_cam_33, R) < 0.5
+
+
+def test_visual_words_rank_the_frame_a_query_shares_descriptors_with_first():
+    """Frames made of descriptors about their own few of 40 well-apart centres: a query of
+    one frame's centres (new noise, a fifth of its descriptors foreign) is most like that
+    frame by its bag of words."""
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(40, 32)) * 10
+    own = [rng.choice(40, 6, replace=False) for _ in range(12)]
+
+    def descs(ids, n=60):
+        return centres[rng.choice(ids, n)] + rng.normal(size=(n, 32))
+
+    words = anchors.VisualWords.of([descs(ids) for ids in own], words=40)
+    assert words.frames_NW.shape == (12, 40)
+    np.testing.assert_allclose(np.linalg.norm(words.frames_NW, axis=1), 1, atol=1e-5)
+    for j, ids in enumerate(own):
+        query = np.concatenate([descs(ids, 40), descs(rng.choice(40, 3), 10)])
+        assert np.argmax(words.frames_NW @ words.bag(query)) == j
+
+
+def test_a_shortlisted_retrieval_matches_only_the_shortlist_and_finds_the_same_frames(
+    monkeypatch,
+):
+    """Over a short list of 6 of the room's 24 frames, retrieval matches 6 frames a query and
+    puts first the frames that matching every frame puts first."""
+    index, K, renderer, rc = room_index()
+    every = dataclasses.replace(rc, retrieval_shortlist=0)
+    short = dataclasses.replace(rc, retrieval_shortlist=6)
+    assert index.prepare(short).words.frames_NW.shape[0] == 24
+    matched = []
+    real_match = anchors.match
+    monkeypatch.setattr(anchors, "match", lambda *a, **k: matched.append(1) or real_match(*a, **k))
+    path = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)
+    for R, c in path[::4]:
+        query = (renderer.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8)
+        feats = matching.features(query, rc.sift_contrast)
+        matched.clear()
+        found = index.retrieve(feats, short)
+        assert len(matched) == 6
+        assert found == index.retrieve(feats, every)
