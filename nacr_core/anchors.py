@@ -206,7 +206,7 @@ class AnchorIndex:
 @dataclass
 class VisualWords:
     """A vocabulary of descriptors (k-means centres, (W, D)), its words' inverse document
-    frequencies (W,), and each frame's bag of words (`bag`, (N, W))."""
+    frequencies (W,), and each frame's unit tf-idf bag of words (N, W)."""
 
     centres_WD: np.ndarray
     idf_W: np.ndarray
@@ -216,32 +216,34 @@ class VisualWords:
     def of(cls, descs, words: int = 256, sample: int = 20_000, iterations: int = 8, seed=0):
         """The vocabulary of frames' descriptors (`descs`, one (N_j, D) array a frame): Lloyd's
         k-means on a seeded sample of them, started from `words` of that sample."""
-        every = np.concatenate([d for d in descs if len(d)]).astype(np.float32)
+        every = np.concatenate(descs).astype(np.float32)
         rng = np.random.default_rng(seed)
         x = every[rng.choice(len(every), min(sample, len(every)), replace=False)]
         centres = x[rng.choice(len(x), min(words, len(x)), replace=False)].copy()
-        for _ in range(iterations):
+        for _ in range(iterations if len(centres) else 0):
             label = nearest_centre(x, centres)
             for w in np.unique(label):
                 centres[w] = x[label == w].mean(0)
-        counts = [np.bincount(nearest_centre(d, centres), minlength=len(centres)) for d in descs]
-        seen = np.array([np.count_nonzero(c) for c in np.array(counts).T])
-        idf = np.log(len(descs) / np.maximum(seen, 1)).astype(np.float32)
-        vocab = cls(centres, idf, np.zeros((0, len(centres)), np.float32))
-        vocab.frames_NW = np.array([vocab.weigh(c) for c in counts], np.float32)
-        return vocab
-
-    def weigh(self, counts_W) -> np.ndarray:
-        """Word counts as a unit tf-idf vector."""
-        v = counts_W * self.idf_W
-        return v / max(float(np.linalg.norm(v)), 1e-12)
+        counts = np.array([word_counts(d, centres) for d in descs]).reshape(len(descs), -1)
+        idf = np.log(len(descs) / np.maximum(np.count_nonzero(counts, axis=0), 1))
+        return cls(centres, idf, np.array([tf_idf(c, idf) for c in counts], np.float32))
 
     def bag(self, desc_ND) -> np.ndarray:
         """Descriptors' unit tf-idf bag of words (W,)."""
-        if not len(desc_ND):
-            return np.zeros(len(self.centres_WD), np.float32)
-        label = nearest_centre(desc_ND, self.centres_WD)
-        return self.weigh(np.bincount(label, minlength=len(self.centres_WD)))
+        return tf_idf(word_counts(desc_ND, self.centres_WD), self.idf_W)
+
+
+def word_counts(desc_ND, centres_WD) -> np.ndarray:
+    """(W,) how many of the descriptors have each centre nearest."""
+    if not len(desc_ND) or not len(centres_WD):
+        return np.zeros(len(centres_WD), int)
+    return np.bincount(nearest_centre(desc_ND, centres_WD), minlength=len(centres_WD))
+
+
+def tf_idf(counts_W, idf_W) -> np.ndarray:
+    """Word counts weighed by their inverse document frequencies, as a unit vector."""
+    v = counts_W * idf_W
+    return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 def nearest_centre(x_ND, centres_WD) -> np.ndarray:

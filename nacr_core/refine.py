@@ -67,7 +67,7 @@ class RefineConfig:
     query sees (a CRR pose turned around)."""
     retrieval_shortlist: int = 0
     """Retrieval matches only the frames whose bags of visual words are most like the
-    query's, this many, where the map holds more (0: every frame; `cpu`: 256): a map of
+    query's, this many, where the map holds more (0: every frame; `cpu`: 128): a map of
     thousands of frames then costs a retrieval what one of a few hundred does
     (docs/EXPERIMENTS.md: Scaling)."""
     retrieve_below: int = 1_000_000
