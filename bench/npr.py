@@ -70,9 +70,10 @@ def run_variant(
         )
         index_s, index_mb = time.time() - t0, None
     else:
-        index = read_index(dirs["BuildAnchorIndex"])[0].prepare(cfg)
+        index = read_index(dirs["BuildAnchorIndex"])[0]
         manifest = json.loads((dirs["BuildAnchorIndex"] / "manifest.json").read_text())
         index_s, index_mb = manifest["duration_s"], index_size_mb(dirs["BuildAnchorIndex"])
+    index.prepare(cfg)
     Rs, cs, steps, t0 = [], [], [], time.time()
     for i in test:
         query, K = fs.nerf_view(i)

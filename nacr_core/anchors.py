@@ -36,6 +36,7 @@ INDEX_FIELDS = (
     "anchor_verify_px",
     "anchor_verify_frames",
     "anchor_verify_baseline",
+    "anchor_verify_beyond",
     "anchor_triangulate",
 )
 """The RefineConfig fields an index depends on (and its artifact version keys on)."""
@@ -294,7 +295,8 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
 def _verifying_frames(j, X_M3, R_wfc_33, centre_3, near, config) -> list[int]:
     """The `anchor_verify_frames` frames nearest frame j (at R_wfc_33, centre_3; X_M3: its
     lifted points); where all of them lie closer than `anchor_verify_baseline` times the
-    points' median depth, the nearest beyond that distance instead."""
+    points' median depth, the nearest beyond `anchor_verify_beyond` times it (that distance
+    where 0) instead."""
     count = max(1, config.anchor_verify_frames)
 
     def nearest(min_distance=0.0):
@@ -308,7 +310,7 @@ def _verifying_frames(j, X_M3, R_wfc_33, centre_3, near, config) -> list[int]:
     depth = float(np.median(np.linalg.norm(X_M3 - centre_3, axis=1)))
     baseline = config.anchor_verify_baseline * depth
     if np.all(np.linalg.norm(near.centres_N3[frames] - centre_3, axis=1) < baseline):
-        return nearest(baseline)
+        return nearest(max(config.anchor_verify_beyond * depth, baseline))
     return frames
 
 

@@ -59,19 +59,20 @@ PRESETS: dict[str, dict[str, dict]] = {
         },
         # PnP inliers within 1 px: a lifted point whose NeRF depth is a few per cent off
         # reprojects 1-4 px wrong and pulls the pose (NPR threshold); anchor keypoints lifted
-        # only where one of the 4 nearest mapping frames confirms the depth, or where those
-        # lie within a tenth of the anchor's depth, one of the 4 nearest beyond it (Anchor
-        # verification, Verifying frames at a baseline); the 6 mapping frames nearest the
-        # estimate as anchors (NPR anchors); their verified keypoints triangulated where 1 px
-        # fixes the depth to 3% (Triangulated anchor points); no render rounds, and retrieval
-        # only where the nearest anchors' joint PnP keeps fewer than 100 inliers (Anchor
-        # index and render rounds), among the 128 frames most like the query by their bags of
-        # visual words (Scaling)
+        # only where one of the 4 nearest mapping frames confirms the depth or, where those
+        # lie within a tenth of the anchor's depth (a dense capture), one of the 4 nearest
+        # beyond a fifth of it (Anchor verification, Verifying frames at a baseline,
+        # Scaling); the 6 mapping frames nearest the estimate as anchors (NPR anchors); their
+        # verified keypoints triangulated where 1 px fixes the depth to 3% (Triangulated
+        # anchor points); no render rounds, and retrieval only where the nearest anchors'
+        # joint PnP keeps fewer than 100 inliers (Anchor index and render rounds), among the
+        # 128 frames most like the query by their bags of visual words (Scaling)
         "refine": {
             "max_error_px": 1.0,
             "anchor_verify_px": 0.5,
             "anchor_verify_frames": 4,
             "anchor_verify_baseline": 0.1,
+            "anchor_verify_beyond": 0.2,
             "anchors": 6,
             "anchor_triangulate": 0.03,
             "iterations": 0,

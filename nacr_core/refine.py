@@ -99,6 +99,12 @@ class RefineConfig:
     frame sees a keypoint from far enough away: half a pixel there admits depth errors of
     several per cent, and no depth is triangulated
     (docs/EXPERIMENTS.md: Verifying frames at a baseline)."""
+    anchor_verify_beyond: float = 0.0
+    """Where `anchor_verify_baseline` finds a capture dense, the verifying frames are the
+    nearest beyond this fraction of the anchor's median keypoint depth (0: beyond
+    `anchor_verify_baseline` itself; `cpu`: 0.2), so that a dense capture's points are
+    triangulated from more parallax than its sparser neighbours give
+    (docs/EXPERIMENTS.md: Scaling)."""
     anchor_triangulate: float = 0.0
     """> 0: move each verified anchor keypoint along its ray to the depth that its matches in
     the verifying frames give at their known poses (`depth_along_rays`), where one pixel

@@ -431,6 +431,22 @@ def test_verifying_frames_at_a_baseline_catch_the_depth_error_of_a_dense_capture
         np.testing.assert_array_equal(a.X_N3, b.X_N3)
 
 
+def test_a_dense_capture_verifies_beyond_its_own_distance():
+    """Frames 0.0099 apart along a line, their points 1 away: every 4 nearest lie within a
+    tenth of the depth, so the verifying frames are the nearest at least 0.1 away (from the
+    11th on), or 0.2 with `anchor_verify_beyond` (the 21st); frames 0.15 apart are verified
+    by their nearest whatever it says."""
+    X = np.array([[0.0, 0.0, 1.0]])
+    for spacing, beyond, first in ((0.0099, 0.0, 11), (0.0099, 0.2, 21), (0.15, 0.2, 1)):
+        centres = np.c_[np.arange(60) * spacing, np.zeros(60), np.zeros(60)]
+        near = geo.PoseNeighbours(np.repeat(np.eye(3)[None], 60, 0), centres)
+        cfg = refine.RefineConfig(
+            anchor_verify_frames=4, anchor_verify_baseline=0.1, anchor_verify_beyond=beyond
+        )
+        got = anchors._verifying_frames(0, X, np.eye(3), centres[0], near, cfg)
+        assert sorted(got) == list(range(first, first + 4)), (spacing, beyond, got)
+
+
 def test_lift_closed_form_and_depth_edges():
     """Keypoints lift to centre + unit ray * depth; those on a depth edge (a wall at 1 m in
     front of one at 2 m) or on thin opacity are not lifted."""
