@@ -72,10 +72,18 @@ def data_root_for(scene: str, out: Path) -> Path:
     return out / "data" if demo.factor_of(scene) else SHARED
 
 
-def _manifest(art: Path, scene: str, stage: str) -> dict:
+def stage_manifests(task, stages) -> dict[str, dict]:
+    """The manifest of each of `stages` in `task`'s dependency graph: the versions it was
+    built from, which `latest` need not be (another variant's build moves it)."""
     from data_contracts import read_manifest
 
-    return read_manifest(art / scene / stage / "latest" / "manifest.json")
+    dirs, todo = {}, [task]
+    while todo:
+        t = todo.pop()
+        if hasattr(t, "artifact_dir"):  # MapScene and the like only gather stages
+            dirs.setdefault(type(t).__name__, t.artifact_dir)
+        todo += luigi.task.flatten(t.requires())
+    return {st: read_manifest(dirs[st] / "manifest.json") for st in stages}
 
 
 def run_scene(scene: str, preset: str, out: Path, params: dict | None = None) -> dict:
@@ -87,8 +95,7 @@ def run_scene(scene: str, preset: str, out: Path, params: dict | None = None) ->
         if not luigi.build([task], local_scheduler=True, log_level="WARNING"):
             raise RuntimeError(f"pipeline failed for {scene}")
         metrics = json.loads((task.artifact_dir / "metrics.json").read_text())
-        art = out / "artifacts"
-        stages = {st: _manifest(art, scene, st) for st in STAGES}
+        stages = stage_manifests(task, STAGES)
     row = {
         "bench": "scene",
         "scene": scene,
@@ -195,8 +202,8 @@ def run_scaling(preset: str, out: Path, factors=SCALING, map_only=SCALING_MAP_ON
             task = (pipeline.EvaluateScene if whole else pipeline.MapScene)(scene=scene)
             if not luigi.build([task], local_scheduler=True, log_level="WARNING"):
                 raise RuntimeError(f"the scaling run failed for {scene}")
-        stages = STAGES if whole else MAP_STAGES
-        ms = {st: _manifest(out / "artifacts", scene, st) for st in stages}
+            ms = stage_manifests(task, STAGES if whole else MAP_STAGES)
+            metrics = json.loads((task.artifact_dir / "metrics.json").read_text()) if whole else {}
         row = {
             "bench": "scaling",
             "preset": preset,
@@ -213,11 +220,6 @@ def run_scaling(preset: str, out: Path, factors=SCALING, map_only=SCALING_MAP_ON
             row.update({f"{st}_{k}": v for k, v in m.get("work", {}).items()})
             assert d.is_dir()
         if whole:
-            metrics = json.loads(
-                (
-                    out / "artifacts" / scene / "EvaluateScene" / "latest" / "metrics.json"
-                ).read_text()
-            )
             for method in ("crr", "npr"):
                 for k in METRIC_KEYS:
                     row[f"{method}_{k}"] = metrics[method][k]

@@ -56,6 +56,9 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
         assert r["IngestScene_images_read"] > 0 and r["FitNerf_mb"] > 0
     # 1x and 2x end to end (1x: the scene row's own map), 4x mapped only
     assert scaling[0]["npr_median_rot_deg"] == scene["npr_median_rot_deg"]
+    # the same map's stages, though the ablations built other Stage-1 versions since
+    assert scaling[0]["map_s"] == scene["map_s"]
+    assert scaling[0]["TrainStage1_s"] == scene["TrainStage1_s"]
     assert "npr_seconds_per_query" in scaling[1] and "npr_seconds_per_query" not in scaling[2]
 
     # bench.nerf on that map's NeRF: a row per held-out view and their summary, whose
@@ -73,8 +76,9 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     import pipeline
 
     with run.roots(tmp_path / "data", tmp_path / "artifacts", "tiny"):
-        nerf_seed = seed_of(pipeline.FitNerf(scene="demo").version())
-    fitted = run._manifest(tmp_path / "artifacts", "demo", "FitNerf")["figures"]
+        fit_task = pipeline.FitNerf(scene="demo")
+        nerf_seed = seed_of(fit_task.version())
+        fitted = run.stage_manifests(fit_task, ["FitNerf"])["FitNerf"]["figures"]
     variants = ["--fit", "{}", "--fit", json.dumps({"steps": 7})]
     again, fewer = nerf.main(
         ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", *variants]
