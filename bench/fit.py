@@ -37,7 +37,7 @@ import luigi
 import numpy as np
 
 import data_contracts as dc
-from bench.run import data_root_for, present, roots, scene_parser, table
+from bench.run import data_root_for, present, roots, scene_parser, stage_dirs, table
 from nacr_core import demo, localize, metrics, nerf, novel_views, presets, regressor, training
 from nacr_core import geometry as geo
 from nacr_core.imagestack import ImageStack
@@ -148,8 +148,8 @@ def at_nerf_resolution(stage1, fs, real, syn):
     """The training images at the NeRF's resolution instead of the working one: the mapping
     frames' second copies (`FrameSet.nerf_view`, as FitNerf reads them), and the kept novel
     views rendered again at the same scale from their poses and appearance codes by the
-    map's NeRF. The regressor's patch must grow by that scale for the same token grid."""
-    import pipeline
+    map's NeRF (the version those views were rendered by). The regressor's patch must grow
+    by that scale for the same token grid."""
     from tasks.nerf import training_views
 
     train = list(fs.select("train"))
@@ -160,9 +160,9 @@ def at_nerf_resolution(stage1, fs, real, syn):
     (w, h), (h2, w2) = fs.sizes_N2[train[0]], real.images[0].shape[:2]
     S = np.diag([w2 / w, h2 / h, 1.0])
     K = S @ syn.K
-    views_dir = stage1.upstream_dir("FilterViews")
-    codes = dc.read_table(views_dir / "frames.parquet", dc.FRAMES).column("appearance_code")
-    nerf_model = nerf.SceneNerf.load(pipeline.FitNerf(scene=stage1.scene).artifact_dir / "nerf.pt")
+    dirs = stage_dirs(stage1)
+    codes = dc.read_table(dirs["FilterViews"] / "frames.parquet", dc.FRAMES)["appearance_code"]
+    nerf_model = nerf.SceneNerf.load(dirs["FitNerf"] / "nerf.pt")
 
     def rendered():
         for j, code in enumerate(codes.to_pylist()):

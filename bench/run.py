@@ -72,17 +72,23 @@ def data_root_for(scene: str, out: Path) -> Path:
     return out / "data" if demo.factor_of(scene) else SHARED
 
 
-def stage_manifests(task, stages) -> dict[str, dict]:
-    """The manifest of each of `stages` in `task`'s dependency graph: the versions it was
-    built from, which `latest` need not be (another variant's build moves it)."""
-    from data_contracts import read_manifest
-
+def stage_dirs(task) -> dict[str, Path]:
+    """The artifact directory of each stage in `task`'s dependency graph: the versions it
+    was built from, which `latest` need not be (another variant's build moves it)."""
     dirs, todo = {}, [task]
     while todo:
         t = todo.pop()
         if hasattr(t, "artifact_dir"):  # MapScene and the like only gather stages
             dirs.setdefault(type(t).__name__, t.artifact_dir)
         todo += luigi.task.flatten(t.requires())
+    return dirs
+
+
+def stage_manifests(task, stages) -> dict[str, dict]:
+    """The manifest of each of `stages` in `task`'s dependency graph (`stage_dirs`)."""
+    from data_contracts import read_manifest
+
+    dirs = stage_dirs(task)
     return {st: read_manifest(dirs[st] / "manifest.json") for st in stages}
 
 

@@ -179,7 +179,7 @@ class AnchorIndex:
         if config.retrieval <= 0:
             return []
         candidates = np.arange(len(self.frames))
-        if 0 < config.retrieval_shortlist < len(self.frames):
+        if self._shortlists(config):
             words = self.words
             similar = words.frames_NW @ words.bag(query_feats.desc)
             candidates = np.sort(np.argsort(-similar, kind="stable")[: config.retrieval_shortlist])
@@ -199,9 +199,13 @@ class AnchorIndex:
     def prepare(self, config) -> AnchorIndex:
         """Make now what `retrieve` needs under `config` (a large map's visual words: about
         a second at 1,280 frames), so that no query's time includes it."""
-        if config.retrieval > 0 and 0 < config.retrieval_shortlist < len(self.frames):
+        if config.retrieval > 0 and self._shortlists(config):
             self.words  # noqa: B018 (made and cached)
         return self
+
+    def _shortlists(self, config) -> bool:
+        """Whether retrieval under `config` ranks the frames by their words first."""
+        return 0 < config.retrieval_shortlist < len(self.frames)
 
 
 @dataclass
