@@ -13,8 +13,8 @@ A variant is a JSON object of RefineConfig fields over the preset's; none given:
 --more-queries N (demo scenes): also N queries that the scene lacks, rendered along a path of
 the query sequence's kind and lit as its queries (`demo.more_queries`), each refined from its
 true pose turned by --start-error DEG about a random axis and moved by FRAC of the scene
-scale in a random direction (default 5 0.1, about CRR's error on the demo): NPR's accuracy on
-more than the scene's 12 queries, apart from CRR's.
+scale in a random direction (default 5 0.1, about CRR's error on the demo): NPR's accuracy
+and seconds a query on more than the scene's 12 queries, apart from CRR's.
 """
 
 from __future__ import annotations
@@ -120,14 +120,16 @@ def more_queries(config, scale, model, index, cfg, n: int, start_error, seed: in
     start_error[1] x `scale`: medians, the share within 1 degree, the rotation quartiles."""
     rng = np.random.default_rng(seed)
     K = demo.intrinsics(config)
-    Rs, cs, R_gt, c_gt = [], [], [], []
+    Rs, cs, R_gt, c_gt, seconds = [], [], [], [], 0.0
     for R, c, rgb in demo.more_queries(config, n, seed):
         axis, move = rng.normal(size=3), rng.normal(size=3)
         turn = geo.rotation_from_axis_angle(
             axis / np.linalg.norm(axis) * np.deg2rad(start_error[0])
         )
         c0 = c + move / np.linalg.norm(move) * start_error[1] * scale
+        t0 = time.time()
         ref, start = refine.refine_query(model, index, rgb, K, turn @ R, c0, cfg)
+        seconds += time.time() - t0
         none = refine.lost(ref, start)
         Rs.append(None if none else ref.R_world_from_cam_33)
         cs.append(None if none else ref.centre_3)
@@ -141,6 +143,7 @@ def more_queries(config, scale, model, index, cfg, n: int, start_error, seed: in
         "more_median_rot_deg": s["median_rot_deg"],
         "more_median_trans_rel": s["median_trans_rel"],
         "more_within_1deg": float(np.mean(rot <= 1.0)),
+        "more_seconds_per_query": seconds / max(n, 1),
         "more_rot_quartiles_deg": [round(float(np.percentile(rot, q)), 4) for q in (25, 75)],
         # per query, None where NPR lost it: for medians over several runs' queries
         "more_per_query_rot_deg": [round(float(r), 4) if r < np.inf else None for r in rot],
@@ -173,7 +176,12 @@ def main(argv=None) -> list[dict]:
         "index_s",
     ]
     if any("more_queries" in r for r in rows):
-        keys += ["more_median_rot_deg", "more_median_trans_rel", "more_within_1deg"]
+        keys += [
+            "more_median_rot_deg",
+            "more_median_trans_rel",
+            "more_within_1deg",
+            "more_seconds_per_query",
+        ]
     print("\n" + table(rows, keys))
     return rows
 

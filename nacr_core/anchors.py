@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
-from .matching import Features, extract, match, reprojects_within, solve
+from .matching import Features, extract, match, reprojects_within, solve, votes
 
 INDEX_FIELDS = (
     "matcher",
@@ -183,13 +183,8 @@ class AnchorIndex:
             words = self.words
             similar = words.frames_NW @ words.bag(query_feats.desc)
             candidates = np.sort(np.argsort(-similar, kind="stable")[: config.retrieval_shortlist])
-        votes = np.array(
-            [
-                len(match(query_feats, self.frames[j].features, config, votes=True))
-                for j in candidates
-            ]
-        )
-        return [int(candidates[k]) for k in np.argsort(-votes, kind="stable")[: config.retrieval]]
+        counts = votes(query_feats, [self.frames[j].features for j in candidates], config)
+        return [int(candidates[k]) for k in np.argsort(-counts, kind="stable")[: config.retrieval]]
 
     @functools.cached_property
     def words(self) -> VisualWords:

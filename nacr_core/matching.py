@@ -49,6 +49,40 @@ def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndar
     return np.array(good, int).reshape(-1, 2)
 
 
+def ratio_votes(desc_QD: np.ndarray, descs, ratio: float, chunk: int = 1 << 22) -> np.ndarray:
+    """(F,) for each of `descs` (one (N_f, D) array a frame): how many of the query's
+    descriptors pass Lowe's ratio test against that frame, as `ratio_pairs` counts them. The
+    squared distances to a group of frames come from one matrix product, and each frame's two
+    nearest from segment minima, instead of a matcher call per frame. `chunk`: about how many
+    distances a group holds."""
+    work.count(work.PAIRS_MATCHED, len(descs))
+    sizes = np.array([len(d) for d in descs], int)
+    out = np.zeros(len(descs), int)
+    if len(desc_QD) < 2:
+        return out
+    q = np.asarray(desc_QD, np.float32)
+    qq = (q * q).sum(1)[:, None]
+    frames = np.flatnonzero(sizes >= 2)  # a frame of fewer has no second neighbour
+    groups = np.cumsum(sizes[frames]) * len(q) // chunk
+    for g in np.unique(groups):
+        fs = frames[groups == g]
+        x = np.concatenate([descs[f] for f in fs]).astype(np.float32)
+        d2 = q @ x.T  # (Q, N), made squared distances in place
+        d2 *= -2
+        d2 += (x * x).sum(1)
+        d2 += qq
+        np.maximum(d2, 0, out=d2)
+        starts = np.cumsum(sizes[fs]) - sizes[fs]
+        m1 = np.minimum.reduceat(d2, starts, axis=1)  # (Q, F)
+        at_min = d2 == np.repeat(m1, sizes[fs], axis=1)
+        ties = np.add.reduceat(at_min.view(np.uint8), starts, axis=1, dtype=np.int32)
+        d2[at_min] = np.inf
+        m2 = np.minimum.reduceat(d2, starts, axis=1)
+        m2[ties > 1] = m1[ties > 1]  # two nearest at one distance
+        out[fs] = (m1 < ratio**2 * m2).sum(0)
+    return out
+
+
 _XFEAT: dict[str, object] = {}
 
 
@@ -139,6 +173,14 @@ def match(a: Features, b: Features, config, votes: bool = False) -> np.ndarray:
     if config.matcher == "xfeat-lighterglue":
         return lighterglue_pairs(a, b, config.min_match_conf)
     return ratio_pairs(a.desc, b.desc, config.ratio)
+
+
+def votes(query: Features, frames: list[Features], config) -> np.ndarray:
+    """(F,) each frame's matches to the query for retrieval: `match(..., votes=True)`'s
+    count, batched over the frames for `sift`."""
+    if config.matcher == "sift":
+        return ratio_votes(query.desc, [f.desc for f in frames], config.ratio)
+    return np.array([len(match(query, f, config, votes=True)) for f in frames], int)
 
 
 def pnp(uv_N2, X_N3, K_33, width, height, max_error_px):

@@ -10,7 +10,7 @@ from conftest import shared_scene
 from room import AnalyticRenderer
 
 import pipeline
-from nacr_core import anchors, datasets, demo, matching, presets, refine
+from nacr_core import anchors, datasets, demo, matching, presets, refine, work
 from nacr_core import geometry as geo
 from tasks.anchors import read_index, write_index
 from tasks.base import _sha256
@@ -216,23 +216,36 @@ def test_visual_words_rank_the_frame_a_query_shares_descriptors_with_first():
         assert np.argmax(words.frames_NW @ words.bag(query)) == j
 
 
-def test_a_shortlisted_retrieval_matches_only_the_shortlist_and_finds_the_same_frames(
-    monkeypatch,
-):
+def test_a_shortlisted_retrieval_matches_only_the_shortlist_and_finds_the_same_frames():
     """Over a short list of 6 of the room's 24 frames, retrieval matches 6 frames a query and
     puts first the frames that matching every frame puts first."""
     index, K, renderer, rc = room_index()
     every = dataclasses.replace(rc, retrieval_shortlist=0)
     short = dataclasses.replace(rc, retrieval_shortlist=6)
     assert index.prepare(short).words.frames_NW.shape[0] == 24
-    matched = []
-    real_match = anchors.match
-    monkeypatch.setattr(anchors, "match", lambda *a, **k: matched.append(1) or real_match(*a, **k))
     path = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)
     for R, c in path[::4]:
         query = (renderer.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8)
         feats = matching.features(query, rc.sift_contrast)
-        matched.clear()
-        found = index.retrieve(feats, short)
-        assert len(matched) == 6
+        with work.measure() as counts:
+            found = index.retrieve(feats, short)
+        assert counts[work.PAIRS_MATCHED] == 6
         assert found == index.retrieve(feats, every)
+
+
+def test_batched_retrieval_votes_count_what_the_ratio_test_keeps():
+    """`ratio_votes` over the room's frames, in groups of a few frames, gives each frame the
+    number of matches that OpenCV's matcher with Lowe's ratio test keeps; a frame of one
+    descriptor or none gets no vote, and a query descriptor with two equally near
+    descriptors in a frame fails the test there."""
+    index, K, renderer, rc = room_index()
+    R, c = demo.trajectory(np.random.default_rng(4), 24, phase=0.07, radius=0.62, height=1.25)[9]
+    query = (renderer.render_image(K, R, c, W, H)[0] * 255).round().astype(np.uint8)
+    q = matching.features(query, rc.sift_contrast).desc
+    descs = [a.desc_ND for a in index.frames]
+    twice = np.concatenate([q[:5], q[:5]])  # q[:5] each at distance 0 twice: no vote
+    descs += [q[:1], q[:0], twice, np.concatenate([twice, q[5:9]])]
+    expected = [len(matching.ratio_pairs(q, d, rc.ratio)) for d in descs]
+    assert max(expected[:24]) > 40 and expected[-4:-1] == [0, 0, 0] and expected[-1] >= 4
+    got = matching.ratio_votes(q, descs, rc.ratio, chunk=5 * 200 * len(q))
+    assert got.tolist() == expected

@@ -99,6 +99,7 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     )
     # and NPR on 3 queries the scene lacks, from poses 2 degrees and 0.02 of the scale off
     assert base["more_queries"] == 3 and 0 <= base["more_within_1deg"] <= 1
+    assert base["more_seconds_per_query"] > 0
     assert base["more_median_rot_deg"] >= 0 and base["more_median_trans_rel"] >= 0
     per_query = [math.inf if r is None else r for r in base["more_per_query_rot_deg"]]
     assert sorted(per_query)[1] == pytest.approx(base["more_median_rot_deg"], abs=1e-4)
