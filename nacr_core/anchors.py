@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
-from .matching import Features, extract, match, reprojects_within, solve, votes
+from .matching import Features, extract, match, reprojects_within, retrieval_votes, solve
 
 INDEX_FIELDS = (
     "matcher",
@@ -183,7 +183,7 @@ class AnchorIndex:
             words = self.words
             similar = words.frames_NW @ words.bag(query_feats.desc)
             candidates = np.sort(np.argsort(-similar, kind="stable")[: config.retrieval_shortlist])
-        counts = votes(query_feats, [self.frames[j].features for j in candidates], config)
+        counts = retrieval_votes(query_feats, [self.frames[j].features for j in candidates], config)
         return [int(candidates[k]) for k in np.argsort(-counts, kind="stable")[: config.retrieval]]
 
     @functools.cached_property

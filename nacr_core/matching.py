@@ -51,7 +51,8 @@ def ratio_pairs(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndar
 
 def ratio_votes(desc_QD: np.ndarray, descs, ratio: float, chunk: int = 1 << 22) -> np.ndarray:
     """(F,) for each of `descs` (one (N_f, D) array a frame): how many of the query's
-    descriptors pass Lowe's ratio test against that frame, as `ratio_pairs` counts them. The
+    descriptors pass Lowe's ratio test against that frame, as `ratio_pairs` counts them (up to
+    rounding where a distance ratio is `ratio` itself). The
     squared distances to a group of frames come from one matrix product, and each frame's two
     nearest from segment minima, instead of a matcher call per frame. `chunk`: about how many
     distances a group holds."""
@@ -175,7 +176,7 @@ def match(a: Features, b: Features, config, votes: bool = False) -> np.ndarray:
     return ratio_pairs(a.desc, b.desc, config.ratio)
 
 
-def votes(query: Features, frames: list[Features], config) -> np.ndarray:
+def retrieval_votes(query: Features, frames: list[Features], config) -> np.ndarray:
     """(F,) each frame's matches to the query for retrieval: `match(..., votes=True)`'s
     count, batched over the frames for `sift`."""
     if config.matcher == "sift":
