@@ -186,7 +186,8 @@ class _Training(RegressorSwitches, ArtifactTask):
         )
         model.save(out_dir / "regressor.pt")
         write_log(rows, out_dir / "train_log.parquet")
-        return {k: last(rows, k) for k in ("loss_rc", "loss_r", "dir_err_deg")}
+        figures = {k: last(rows, k) for k in ("loss_rc", "loss_r", "dir_err_deg")}
+        return {k: v for k, v in figures.items() if v is not None}  # loss_r: Stage 2's alone
 
 
 class TrainStage1(_Training):

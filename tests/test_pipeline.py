@@ -70,6 +70,13 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
     assert fig["kept_brisque_median"] == pytest.approx(np.median(scores))
     assert fig["kept_brisque_median"] <= fig["threshold"]
     assert set(kept.column("split").to_pylist()) <= {"synthetic"}
+    # each training stage reports the losses it trained with: the rendering loss is Stage 2's
+    s1, s2 = (
+        dc.read_manifest(art / f"demo/{s}/latest/manifest.json")["figures"]
+        for s in ("TrainStage1", "TrainStage2")
+    )
+    assert "loss_r" not in s1 and isinstance(s2["loss_r"], float)
+    assert all(isinstance(s[k], float) for s in (s1, s2) for k in ("loss_rc", "dir_err_deg"))
     report = (task.artifact_dir / "report.html").read_text()
     frames = dc.read_table(art / "demo/IngestScene/latest/frames.parquet", dc.FRAMES)
     queries = [
