@@ -79,7 +79,8 @@ def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
 
 
 FIT_KEYS = ["scene", "variant", "seed", "steps", "fit_s", "peak_mb", "heldout_psnr"]
-FIT_KEYS += ["heldout_psnr_fitted_code", "heldout_depth_err_rel", "train_psnr"]
+FIT_KEYS += ["heldout_psnr_fitted_code", "heldout_depth_err_rel", "keypoint_depth_err_rel"]
+FIT_KEYS += ["train_psnr"]
 
 
 def fit_variants(scene: str, preset: str, out, variants: list[dict], seeds: list[int]):

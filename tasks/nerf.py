@@ -137,6 +137,7 @@ def fit_scene(
         "normalisation": kind,
         "content_points": len(content),
         "depth_keypoints": len(sparse[0]),
+        "keypoint_depth_err_rel": nerf.keypoint_depth_error(model, views.sampler(), sparse),
     }
     return model, rows, figures
 

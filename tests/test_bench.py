@@ -86,6 +86,8 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     )
     for k in ("heldout_psnr", "heldout_psnr_fitted_code", "heldout_depth_err_rel", "steps"):
         assert again[k] == fitted[k], k
+    assert fitted["depth_keypoints"] > 0 and 0 <= fitted["keypoint_depth_err_rel"] < 1
+    assert again["keypoint_depth_err_rel"] == fitted["keypoint_depth_err_rel"]
     assert json.loads(fewer["variant"]) == {"steps": 7} and fewer["steps"] == 7
     assert fewer["heldout_psnr"] != fitted["heldout_psnr"]
     assert again["fit_s"] > 0 and again["peak_mb"] > 50

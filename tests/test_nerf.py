@@ -308,3 +308,28 @@ def test_steps_grow_with_the_square_root_of_the_images_past_steps_frames():
     cfg = nerf.NerfConfig(steps=2500, steps_frames=320)
     assert [cfg.steps_for(n) for n in (80, 320, 1280, 4000)] == [2500, 2500, 5000, 8839]
     assert nerf.NerfConfig(steps=2500).steps_for(4000) == 2500  # steps_frames 0: fixed
+
+
+def test_keypoint_depth_error_is_the_median_relative_error_of_the_rendered_depth():
+    """A renderer whose depth runs 3% long on every ray to a plane 2 units ahead of the camera
+    is 0.03 off at any keypoints; an exact one 0; no keypoints give None."""
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    views = nerf.TrainingViews([np.zeros((48, 64, 3), np.uint8)], [K], [np.eye(3)], [np.zeros(3)])
+    uv = np.random.default_rng(1).uniform([0, 0], [64, 48], (500, 2))
+    z = 2.0 * np.linalg.norm(np.c_[(uv - K[:2, 2]) / 50.0, np.ones(len(uv))], axis=1)
+    sparse = (np.zeros(len(uv), int), uv, z)
+
+    class Plane:
+        centre = torch.zeros(3)
+
+        def __init__(self, stretch):
+            self.stretch = stretch
+
+        def render_chunked(self, o, d):
+            return None, self.stretch * (2.0 - o[:, 2]) / d[:, 2], None
+
+    sampler = views.sampler()
+    assert nerf.keypoint_depth_error(Plane(1.03), sampler, sparse) == pytest.approx(0.03, abs=1e-5)
+    assert nerf.keypoint_depth_error(Plane(1.0), sampler, sparse, limit=50) < 1e-5
+    none = (np.zeros(0, int), np.zeros((0, 2)), np.zeros(0))
+    assert nerf.keypoint_depth_error(Plane(1.0), sampler, none) is None

@@ -102,6 +102,22 @@ class RaySampler:
         )
 
 
+def keypoint_depth_error(model, sampler: RaySampler, sparse_depth, limit: int = 4096):
+    """Median |t - z| / z of the NeRF's depth t at up to `limit` of the triangulated keypoints
+    of the views it was fitted on (`fit`'s `sparse_depth`: view index, uv, distance z), drawn
+    at a fixed seed; None where there are none. These are the points NPR's anchors lift, and
+    a fit can be further off there than its held-out views' depth error shows
+    (docs/EXPERIMENTS.md, Held-out NeRF error)."""
+    view, uv, z = sparse_depth
+    if len(z) == 0:
+        return None
+    pick = np.random.default_rng(0).permutation(len(z))[:limit]
+    o, d, _ = sampler.rays_at(view[pick], uv[pick])
+    dev = model.centre.device
+    t = model.render_chunked(o.to(dev), d.to(dev))[1].cpu().numpy().ravel()
+    return float(np.median(np.abs(t - z[pick]) / z[pick]))
+
+
 def psnr(a, b) -> float:
     mse = float(((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2).mean())
     return float(-10 * np.log10(max(mse, 1e-10)))
