@@ -272,11 +272,26 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise SceneError(f"{path}: image is missing")
     if path.stat().st_size == 0:
         raise SceneError(f"{path}: image file is empty (0 bytes)")
+    img = _decode(path)
+    return img.shape[1], img.shape[0]
+
+
+def _decode(path: Path) -> np.ndarray:
+    """The stored pixels of an image file as OpenCV decodes them, EXIF orientation ignored.
+    A JPEG cut short (an interrupted copy) decodes without an error, its missing rows grey,
+    so one whose last scan has no end-of-image marker after it is refused."""
     work.count(work.IMAGES_READ)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise SceneError(f"{path}: image cannot be decoded")
-    return img.shape[1], img.shape[0]
+    data = path.read_bytes()
+    # a scan's entropy-coded data stuffs each 0xFF byte (0xFF00): no marker occurs inside it
+    if data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+        raise SceneError(
+            f"{path}: the JPEG is cut short (no end-of-image marker after its last scan); "
+            "copy the file again"
+        )
+    return img
 
 
 def read_source_rgb(path: Path) -> np.ndarray:
@@ -285,10 +300,7 @@ def read_source_rgb(path: Path) -> np.ndarray:
     warns about); grayscale to three equal channels; 16-bit to 8-bit (v / 257, so 65535 is
     255); floating point (EXR, HDR) clipped to [0, 1]; an alpha channel composited over
     white."""
-    work.count(work.IMAGES_READ)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-    if img is None:
-        raise SceneError(f"{path}: image cannot be decoded")
+    img = _decode(Path(path))
     if img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3:  # the common case
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if img.dtype == np.uint16:

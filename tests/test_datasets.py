@@ -207,6 +207,11 @@ def _break(case: str, d: Path):
         sorted((d / "train/rgb").glob("*.png"))[0].write_bytes(b"")
     elif case == "unreadable image":
         sorted((d / "train/rgb").glob("*.png"))[0].write_bytes(b"not a png")
+    elif case == "cut-short jpeg":  # OpenCV decodes it, the missing rows grey
+        png = sorted((d / "train/rgb").glob("*.png"))[0]
+        jpg = cv2.imencode(".jpg", cv2.imread(str(png)))[1].tobytes()
+        png.unlink()
+        png.with_suffix(".jpg").write_bytes(jpg[: len(jpg) // 2])
     elif case == "count mismatch":
         p.unlink()
     elif case == "non-orthonormal":
@@ -250,6 +255,7 @@ def _break(case: str, d: Path):
         ("missing folder", "no such scene"),
         ("empty image", "empty"),
         ("unreadable image", "cannot be decoded"),
+        ("cut-short jpeg", r"rgb/f001.color.jpg: the JPEG is cut short"),
         ("count mismatch", "no partner: calibration/f002.calibration.txt, rgb/f002.color.png"),
         ("non-orthonormal", "not orthonormal"),
         ("nan", "NaN"),
@@ -470,6 +476,30 @@ def test_bad_query_folder_names_the_file_and_the_problem(tmp_path, lines, names,
         datasets.read_query_folder(d)
     with pytest.raises(datasets.SceneError, match="does not exist"):
         datasets.read_query_folder(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("progressive", [False, True])
+def test_a_cut_short_jpeg_query_is_refused_and_a_whole_one_read(tmp_path, progressive):
+    d = _query_folder(tmp_path / "q", "* 70 70 40 30\n", names=())
+    rng = np.random.default_rng(1)
+    bgr = cv2.GaussianBlur(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (5, 5), 0)
+    flags = [cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)]
+    jpg = cv2.imencode(".jpg", bgr, flags)[1].tobytes()
+    scans = jpg.count(b"\xff\xda")
+    assert scans > 1 if progressive else scans == 1
+    (d / "whole.jpg").write_bytes(jpg + b"\x00" * 64)  # bytes after the end-of-image marker
+    (q,) = datasets.read_query_folder(d)
+    want = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(
+        datasets.read_source_rgb(q.image_path), cv2.cvtColor(want, cv2.COLOR_BGR2RGB)
+    )
+    for cut in (0.5, 0.9):
+        (d / "cut.jpg").write_bytes(jpg[: int(len(jpg) * cut)])
+        assert cv2.imread(str(d / "cut.jpg")) is not None  # OpenCV alone takes it
+        with pytest.raises(datasets.SceneError, match=r"cut.jpg: the JPEG is cut short"):
+            datasets.read_query_folder(d)
+        with pytest.raises(datasets.SceneError, match=r"cut.jpg: the JPEG is cut short"):
+            datasets.read_source_rgb(d / "cut.jpg")
 
 
 def test_demo_view_is_the_frame_as_stored_and_as_ingested(tmp_path):
