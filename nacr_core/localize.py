@@ -3,6 +3,7 @@ RANSAC (centre from moments, rotation from directions)."""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -18,6 +19,10 @@ class LocalizeConfig:
     """Solver settings; the centre threshold is a fraction of the scene scale."""
     min_inliers: int = 6
     """A pose with fewer centre or rotation inliers is reported as failed."""
+    min_inlier_share: float = 0.15
+    """So is one whose inliers are fewer than this share of the finite rays: the rays of an
+    image of noise still agree by chance in a few (docs/EXPERIMENTS.md, CRR on images with
+    nothing to localize). A failed CRR pose leaves NPR to start from retrieval."""
 
 
 @dataclass
@@ -56,7 +61,8 @@ def localize(
         )
     sol = geo.solve_pose(cam[ok], d[ok], m[ok], cd[ok], cm[ok], scene_scale, config.ransac, rng)
     inl = int(min(sol.centre_inliers_N.sum(), sol.rotation_inliers_N.sum()))
-    if inl < config.min_inliers:
+    need = max(config.min_inliers, math.ceil(config.min_inlier_share * ok.sum()))
+    if inl < need:
         return Localization(
             uv,
             d,
@@ -67,7 +73,7 @@ def localize(
             None,
             inl,
             time.time() - t0,
-            f"only {inl} RANSAC inliers (< {config.min_inliers})",
+            f"only {inl} of {ok.sum()} rays are RANSAC inliers (< {need})",
         )
     return Localization(
         uv, d, m, cd, cm, sol.R_world_from_cam_33, sol.centre_3, inl, time.time() - t0

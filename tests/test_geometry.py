@@ -1,4 +1,6 @@
 import numpy as np
+import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -145,3 +147,43 @@ def test_pose_neighbours_beyond_a_distance_equal_the_rule_on_the_far_poses():
             assert (np.linalg.norm(c[got] - cq, axis=1) >= d).all()
     everything = index.nearest(R[0], c[0], 5, min_distance=100.0)
     np.testing.assert_array_equal(everything, index.nearest(R[0], c[0], 5))
+
+
+class _RaysModel:
+    """A stand-in regressor that predicts the given rays for every image."""
+
+    def __init__(self, d, m, uv):
+        self.out = [torch.as_tensor(a, dtype=torch.float32) for a in (d, m)]
+        self.uv = torch.as_tensor(uv, dtype=torch.float32)
+
+    def predict(self, img):
+        d, m = (a[None] for a in self.out)
+        ones = torch.ones(1, len(self.uv))
+        return d, m, ones, ones, self.uv
+
+
+@pytest.mark.parametrize("agreeing,localized", [(144, True), (30, True), (16, False)])
+def test_crr_fails_a_pose_that_too_few_of_the_rays_support(agreeing, localized):
+    """Of a 128 x 72 image's 144 patch rays, `agreeing` come from the true pose and the rest
+    point anywhere: a pose is reported only from 15% of the rays (and 6) on."""
+    from nacr_core import localize
+
+    rng = np.random.default_rng(5)
+    R, c = random_pose(rng)
+    K = geo.intrinsics_matrix(110, 110, 64, 36)
+    uv = geo.patch_centres(128, 72, 8)
+    d, m = geo.plucker_rays(uv, K, R, c)
+    bad = np.arange(len(uv)) >= agreeing
+    d[bad] = rng.normal(size=(bad.sum(), 3))
+    d[bad] /= np.linalg.norm(d[bad], axis=1, keepdims=True)
+    m[bad] = np.cross(rng.uniform(-3, 3, (bad.sum(), 3)), d[bad])
+    img = np.zeros((72, 128, 3), np.uint8)
+    cfg = localize.LocalizeConfig()
+    loc = localize.localize(_RaysModel(d, m, uv), img, K, 1.0, cfg, np.random.default_rng(0))
+    if localized:
+        assert loc.note is None and loc.inliers >= agreeing - 1
+        assert geo.rotation_error_deg(loc.R_world_from_cam_33, R) < 0.01
+        assert geo.translation_error(loc.centre_3, c) < 1e-3
+    else:
+        assert loc.R_world_from_cam_33 is None and loc.centre_3 is None
+        assert loc.note == f"only {loc.inliers} of 144 rays are RANSAC inliers (< 22)"
