@@ -278,12 +278,9 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 def _decode(path: Path) -> np.ndarray:
     """The stored pixels of an image file as OpenCV decodes them, EXIF orientation ignored.
-    A JPEG cut short (an interrupted copy) decodes without an error, its missing rows grey,
-    so one whose last scan has no end-of-image marker after it is refused."""
+    A JPEG cut short (an interrupted copy) is refused first, by its markers: one whose last
+    scan has no end-of-image marker after it. The file is read once, and its bytes decoded."""
     work.count(work.IMAGES_READ)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-    if img is None:
-        raise SceneError(f"{path}: image cannot be decoded")
     data = path.read_bytes()
     # a scan's entropy-coded data stuffs each 0xFF byte (0xFF00): no marker occurs inside it
     if data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
@@ -291,6 +288,10 @@ def _decode(path: Path) -> np.ndarray:
             f"{path}: the JPEG is cut short (no end-of-image marker after its last scan); "
             "copy the file again"
         )
+    flags = cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if img is None:
+        raise SceneError(f"{path}: image cannot be decoded")
     return img
 
 
