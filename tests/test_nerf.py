@@ -1,6 +1,7 @@
 """Scene NeRF: fitting beats a baseline, gradients match finite differences, contraction."""
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -99,7 +100,17 @@ def _hash_encoding_reference(table, x_N3, levels, log2_table, base_res, max_res)
     return torch.cat(out, 1)
 
 
-def test_hash_encoding_matches_a_corner_by_corner_reference():
+@pytest.fixture(params=["cpp", "torch"])
+def hash_impl(request, monkeypatch):
+    """Each test that takes it runs on the C++ kernel and on the PyTorch path."""
+    if request.param == "torch":
+        monkeypatch.setattr(nerf_encoding, "_kernel", lambda: None)
+    elif nerf_encoding._kernel() is None:
+        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    return request.param
+
+
+def test_hash_encoding_matches_a_corner_by_corner_reference(hash_impl):
     torch.manual_seed(0)
     args = (6, 2, 10, 4, 96)  # levels 0-2 dense, 3-5 hashed into 2^10 rows
     enc = nerf.HashEncoding(*args).double()
@@ -118,6 +129,56 @@ def test_hash_encoding_matches_a_corner_by_corner_reference():
     assert torch.allclose(enc.table.grad, table.grad, atol=1e-10)
     assert torch.allclose(x_grad, x.grad, atol=1e-9)  # through the trilinear weights
     assert (table.grad != 0).sum() > 1000  # the gradient reaches many rows
+
+
+def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):
+    """float32 at the `cpu` preset's sizes: features and the table's gradient identical (the
+    kernel sums in the PyTorch path's order), the points' gradient equal up to rounding. The
+    point count is a multiple of 64 as the fit's batches are: PyTorch's vectorised sum takes
+    another order in a shorter tail."""
+    if nerf_encoding._kernel() is None:
+        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    torch.manual_seed(0)
+    enc = nerf.HashEncoding(8, 2, 14, 16, 512)  # 3 dense levels, 5 hashed
+    with torch.no_grad():
+        enc.table.normal_(0, 1e-2)
+    x = torch.rand(4096, 3)
+    x[:3] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [0.5, 1, 0]])
+    weights = torch.randn(4096, 16)
+    got = []
+    for kernel in (nerf_encoding._kernel(), None):
+        monkeypatch.setattr(nerf_encoding, "_kernel", lambda k=kernel: k)
+        xg = x.clone().requires_grad_(True)
+        enc.table.grad = None
+        y = enc(xg)
+        (y * weights).sum().backward()
+        got.append((y.detach(), enc.table.grad, xg.grad))
+    (y_k, t_k, x_k), (y_t, t_t, x_t) = got
+    assert torch.equal(y_k, y_t) and torch.equal(t_k, t_t)
+    assert torch.allclose(x_k, x_t, rtol=1e-5, atol=1e-6 * float(x_t.abs().max()))
+    assert (t_k != 0).sum() > 10000 and x_k.abs().max() > 0
+
+
+def test_hash_kernel_keeps_rows_in_range_for_non_finite_points():
+    """A NaN or infinite point gives non-finite features, never a read outside the table."""
+    if nerf_encoding._kernel() is None:
+        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    enc = nerf.HashEncoding(4, 2, 10, 4, 64)
+    x = torch.tensor([[float("nan"), 0.5, 0.5], [0.5, float("inf"), 0.5], [0.2, 0.3, 0.4]])
+    y = enc(x)
+    assert not torch.isfinite(y[0]).any() and not torch.isfinite(y[1]).all()
+    assert torch.isfinite(y[2]).all()
+
+
+def test_hash_grid_choice_is_read_from_the_environment(monkeypatch):
+    kernel = nerf_encoding._kernel
+    monkeypatch.setattr(nerf_encoding, "_kernel", functools.cache(kernel.__wrapped__))
+    monkeypatch.setenv("NACR_HASHGRID", "torch")
+    assert nerf_encoding._kernel() is None  # PyTorch's path, asked for
+    nerf_encoding._kernel.cache_clear()
+    monkeypatch.setenv("NACR_HASHGRID", "fast")
+    with pytest.raises(ValueError, match="NACR_HASHGRID='fast'"):
+        nerf_encoding._kernel()
 
 
 def test_table_gradient_bincount_and_index_add_agree():

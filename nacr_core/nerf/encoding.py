@@ -1,14 +1,72 @@
-"""The multiresolution hash-grid encoding (gather with a hand-written index_add_ backward,
-several times faster on CPU than autograd's embedding backward), scene contraction and the
-spherical-harmonics direction encoding."""
+"""The multiresolution hash-grid encoding, scene contraction and the spherical-harmonics
+direction encoding.
+
+The encoding has two implementations with the same values: a fused C++ kernel on CPU
+(hashgrid.cpp, built on first use into PyTorch's extension cache), and vectorised PyTorch
+(gather with a hand-written backward, several times faster on CPU than autograd's embedding
+backward) on other devices, where the kernel cannot be built, or with `NACR_HASHGRID=torch`."""
 
 from __future__ import annotations
 
+import functools
+import logging
 import math
+import os
+import time
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
+
+log = logging.getLogger("nacr")
+
+
+@functools.cache
+def _kernel():
+    """torch.ops.nacr_hashgrid, compiled from hashgrid.cpp on first use (a few tens of seconds
+    once a machine; PyTorch's extension cache keeps it), or None: `NACR_HASHGRID=torch`, or
+    the build failed (no C++ compiler or ninja), which is logged once."""
+    choice = os.environ.get("NACR_HASHGRID", "auto")
+    if choice not in ("auto", "torch"):
+        raise ValueError(f"NACR_HASHGRID={choice!r}: expected 'auto' or 'torch'")
+    if choice == "torch":
+        return None
+    t0 = time.time()
+    try:
+        from torch.utils import cpp_extension
+
+        cpp_extension.load(
+            name="nacr_hashgrid",
+            sources=[str(Path(__file__).with_name("hashgrid.cpp"))],
+            extra_cflags=["-O3", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],
+            is_python_module=False,
+        )
+    except Exception as e:  # any build failure leaves the PyTorch path
+        log.warning(f"hash grid: C++ kernel not built ({type(e).__name__}: {e}); using PyTorch")
+        return None
+    log.info(f"hash grid: C++ kernel loaded ({time.time() - t0:.1f} s)")
+    return torch.ops.nacr_hashgrid
+
+
+class _Fused(torch.autograd.Function):
+    """(N, L * F) features of points x (N, 3) by the C++ kernel; gradients for the table and
+    for the points (through the trilinear weights), each only where it is needed."""
+
+    @staticmethod
+    def forward(ctx, table, x, levels, primes, mask: int):
+        ctx.save_for_backward(table, x, levels, primes)
+        ctx.mask = mask
+        return _kernel().forward(x, table, levels, primes, mask)
+
+    @staticmethod
+    def backward(ctx, grad):
+        table, x, levels, primes = ctx.saved_tensors
+        ops, args = _kernel(), (grad, x, table, levels, primes, ctx.mask)
+        g_table = ops.backward_table(*args) if ctx.needs_input_grad[0] else None
+        g_x = ops.backward_points(*args) if ctx.needs_input_grad[1] else None
+        return g_table, g_x, None, None, None
 
 
 class _Interp(torch.autograd.Function):
@@ -84,6 +142,8 @@ class HashEncoding(nn.Module):
             off = torch.tensor([x for x, k in zip(offsets, sel) if k], dtype=torch.int64)
             self.register_buffer(f"res_{name}", r, persistent=False)
             self.register_buffer(f"off_{name}", off, persistent=False)
+        levels_L3 = torch.tensor(np.stack([res, offsets, dense], 1), dtype=torch.int64)
+        self.register_buffer("levels", levels_L3, persistent=False)  # the kernel's view
         self.table = nn.Parameter(torch.empty(int(sum(sizes)), features).uniform_(-1e-4, 1e-4))
         self.out_dim = levels * features
 
@@ -112,6 +172,10 @@ class HashEncoding(nn.Module):
 
     def forward(self, x_N3: torch.Tensor) -> torch.Tensor:
         """(N, levels * features), level-major."""
+        t = self.table
+        fused = x_N3.device.type == "cpu" and x_N3.dtype == t.dtype
+        if fused and t.dtype in (torch.float32, torch.float64) and _kernel() is not None:
+            return _Fused.apply(t, x_N3, self.levels, self.primes.long(), self.mask)
         x_3N = x_N3.t().contiguous()
         parts = []
         if len(self.res_d):
