@@ -271,3 +271,18 @@ def test_probe_summary_of_an_oracle_and_of_a_regressor_that_stays_at_the_source(
     stay = run(at_source)
     assert np.isclose(stay["rot_deg"], 4.0) and np.isclose(stay["trans_rel"], 0.1)
     assert np.isclose(stay["move_followed"], 0) and np.isclose(stay["turn_followed"], 0)
+
+
+def test_hashgrid_bench_times_both_paths_and_finds_them_equal(capsys):
+    from bench import hashgrid
+    from nacr_core.nerf import encoding
+
+    rows = hashgrid.main(["--preset", "tiny", "--repeats", "2"])
+    paths = [r["path"] for r in rows]
+    assert paths == (["cpp", "torch"] if encoding._kernel() is not None else ["torch"])
+    for r in rows:
+        assert r["fit step s"] > 0 and r["render 384x216 s"] > 0
+        assert r["field forward ms"] > 0 and r["proposal 1 forward+backward ms"] > 0
+    if len(rows) == 2:  # features, table gradients and losses: the same up to rounding
+        assert 0 <= rows[0]["max difference"] <= 1e-6
+    assert "| path |" in capsys.readouterr().out
