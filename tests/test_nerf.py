@@ -170,6 +170,17 @@ def test_hash_kernel_keeps_rows_in_range_for_non_finite_points():
     assert torch.isfinite(y[2]).all()
 
 
+def test_hash_kernel_refuses_inputs_of_the_wrong_shape():
+    if nerf_encoding._kernel() is None:
+        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    enc, ops = nerf.HashEncoding(4, 2, 10, 4, 64), nerf_encoding._kernel()
+    args = (enc.levels, enc.primes.long(), enc.mask)
+    with pytest.raises(RuntimeError, match=r"points must be \(N, 3\)"):
+        ops.forward(torch.rand(5, 2), enc.table.detach(), *args)
+    with pytest.raises(RuntimeError, match="gradient must be"):
+        ops.backward_table(torch.rand(5, 3), torch.rand(5, 3), enc.table.detach(), *args)
+
+
 def test_hash_grid_choice_is_read_from_the_environment(monkeypatch):
     kernel = nerf_encoding._kernel
     monkeypatch.setattr(nerf_encoding, "_kernel", functools.cache(kernel.__wrapped__))

@@ -72,25 +72,44 @@ inline void corners(const T* x, const Level& lv, const int64_t* primes, int64_t 
   }
 }
 
-void check(const at::Tensor& x, const at::Tensor& table, const at::Tensor& primes) {
-  TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hash grid kernel: CPU tensors");
-  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "points must be (N, 3)");
-  TORCH_CHECK(table.dim() == 2 && table.scalar_type() == x.scalar_type(),
-              "table must be (rows, F) of the points' dtype");
-  TORCH_CHECK(primes.numel() == 3 && primes.scalar_type() == at::kLong, "primes: 3 int64");
-}
+// One call's inputs, checked and made contiguous.
+struct Inputs {
+  at::Tensor x, table, primes;
+  std::vector<Level> lv;
+  int64_t N, L, F;
+
+  Inputs(const at::Tensor& x_in, const at::Tensor& table_in, const at::Tensor& levels,
+         const at::Tensor& primes_in)
+      : x(x_in.contiguous()), table(table_in.contiguous()), primes(primes_in.contiguous()),
+        lv(read_levels(levels)) {
+    TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hash grid kernel: CPU tensors");
+    TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "points must be (N, 3)");
+    TORCH_CHECK(table.dim() == 2 && table.scalar_type() == x.scalar_type(),
+                "table must be (rows, F) of the points' dtype");
+    TORCH_CHECK(primes.numel() == 3 && primes.scalar_type() == at::kLong, "primes: 3 int64");
+    N = x.size(0);
+    L = lv.size();
+    F = table.size(1);
+  }
+
+  at::Tensor gradient(const at::Tensor& grad) const {
+    TORCH_CHECK(grad.dim() == 2 && grad.size(0) == N && grad.size(1) == L * F &&
+                    grad.scalar_type() == x.scalar_type(),
+                "gradient must be (N, L * F) of the points' dtype");
+    return grad.contiguous();
+  }
+};
 
 at::Tensor hash_forward(const at::Tensor& x_in, const at::Tensor& table_in,
                         const at::Tensor& levels, const at::Tensor& primes_in, int64_t mask) {
-  check(x_in, table_in, primes_in);
-  const auto lv = read_levels(levels);
-  auto x = x_in.contiguous(), table = table_in.contiguous(), pr = primes_in.contiguous();
-  const int64_t N = x.size(0), L = lv.size(), F = table.size(1);
-  auto out = at::empty({N, L * F}, x.options());
-  const int64_t* primes = pr.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hash_forward", [&] {
-    const scalar_t* xp = x.data_ptr<scalar_t>();
-    const scalar_t* tp = table.data_ptr<scalar_t>();
+  const Inputs in(x_in, table_in, levels, primes_in);
+  const auto& lv = in.lv;
+  const int64_t N = in.N, L = in.L, F = in.F;
+  auto out = at::empty({N, L * F}, in.x.options());
+  const int64_t* primes = in.primes.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_forward", [&] {
+    const scalar_t* xp = in.x.data_ptr<scalar_t>();
+    const scalar_t* tp = in.table.data_ptr<scalar_t>();
     scalar_t* op = out.data_ptr<scalar_t>();
     at::parallel_for(0, N, 256, [&](int64_t lo, int64_t hi) {
       int64_t idx[8];
@@ -115,17 +134,16 @@ at::Tensor hash_forward(const at::Tensor& x_in, const at::Tensor& table_in,
 // same row, and within a row the sum runs corner by corner, then point by point, the order
 // of the PyTorch path's bincount.
 at::Tensor hash_backward_table(const at::Tensor& grad_in, const at::Tensor& x_in,
-                               const at::Tensor& table, const at::Tensor& levels,
+                               const at::Tensor& table_in, const at::Tensor& levels,
                                const at::Tensor& primes_in, int64_t mask) {
-  check(x_in, table, primes_in);
-  const auto lv = read_levels(levels);
-  auto x = x_in.contiguous(), grad = grad_in.contiguous(), pr = primes_in.contiguous();
-  const int64_t N = x.size(0), L = lv.size(), F = table.size(1);
-  TORCH_CHECK(grad.size(0) == N && grad.size(1) == L * F, "gradient must be (N, L * F)");
-  auto g_table = at::zeros_like(table, at::MemoryFormat::Contiguous);
-  const int64_t* primes = pr.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hash_backward_table", [&] {
-    const scalar_t* xp = x.data_ptr<scalar_t>();
+  const Inputs in(x_in, table_in, levels, primes_in);
+  const auto& lv = in.lv;
+  const int64_t N = in.N, L = in.L, F = in.F;
+  const auto grad = in.gradient(grad_in);
+  auto g_table = at::zeros_like(in.table);
+  const int64_t* primes = in.primes.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_backward_table", [&] {
+    const scalar_t* xp = in.x.data_ptr<scalar_t>();
     const scalar_t* gp = grad.data_ptr<scalar_t>();
     scalar_t* out = g_table.data_ptr<scalar_t>();
     at::parallel_for(0, L, 1, [&](int64_t lo, int64_t hi) {
@@ -158,18 +176,16 @@ at::Tensor hash_backward_table(const at::Tensor& grad_in, const at::Tensor& x_in
 at::Tensor hash_backward_points(const at::Tensor& grad_in, const at::Tensor& x_in,
                                 const at::Tensor& table_in, const at::Tensor& levels,
                                 const at::Tensor& primes_in, int64_t mask) {
-  check(x_in, table_in, primes_in);
-  const auto lv = read_levels(levels);
-  auto x = x_in.contiguous(), grad = grad_in.contiguous(), table = table_in.contiguous();
-  auto pr = primes_in.contiguous();
-  const int64_t N = x.size(0), L = lv.size(), F = table.size(1);
-  TORCH_CHECK(grad.size(0) == N && grad.size(1) == L * F, "gradient must be (N, L * F)");
-  auto g_x = at::empty_like(x);
-  const int64_t* primes = pr.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hash_backward_points", [&] {
-    const scalar_t* xp = x.data_ptr<scalar_t>();
+  const Inputs in(x_in, table_in, levels, primes_in);
+  const auto& lv = in.lv;
+  const int64_t N = in.N, L = in.L, F = in.F;
+  const auto grad = in.gradient(grad_in);
+  auto g_x = at::empty_like(in.x);
+  const int64_t* primes = in.primes.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_backward_points", [&] {
+    const scalar_t* xp = in.x.data_ptr<scalar_t>();
     const scalar_t* gp = grad.data_ptr<scalar_t>();
-    const scalar_t* tp = table.data_ptr<scalar_t>();
+    const scalar_t* tp = in.table.data_ptr<scalar_t>();
     scalar_t* op = g_x.data_ptr<scalar_t>();
     at::parallel_for(0, N, 256, [&](int64_t lo, int64_t hi) {
       int64_t idx[8];
