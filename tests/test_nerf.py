@@ -178,7 +178,7 @@ def test_hash_kernel_refuses_inputs_of_the_wrong_shape():
     with pytest.raises(RuntimeError, match=r"points must be \(N, 3\)"):
         ops.forward(torch.rand(5, 2), enc.table.detach(), *args)
     with pytest.raises(RuntimeError, match="gradient must be"):
-        ops.backward_table(torch.rand(5, 3), torch.rand(5, 3), enc.table.detach(), *args)
+        ops.backward(torch.rand(5, 3), torch.rand(5, 3), enc.table.detach(), *args, True, True)
 
 
 def test_hash_grid_choice_is_read_from_the_environment(monkeypatch):

@@ -63,10 +63,11 @@ class _Fused(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         table, x, levels, primes = ctx.saved_tensors
-        ops, args = _kernel(), (grad, x, table, levels, primes, ctx.mask)
-        g_table = ops.backward_table(*args) if ctx.needs_input_grad[0] else None
-        g_x = ops.backward_points(*args) if ctx.needs_input_grad[1] else None
-        return g_table, g_x, None, None, None
+        need_table, need_x = ctx.needs_input_grad[:2]
+        g_table, g_x = _kernel().backward(
+            grad, x, table, levels, primes, ctx.mask, need_table, need_x
+        )
+        return (g_table if need_table else None), (g_x if need_x else None), None, None, None
 
 
 class _Interp(torch.autograd.Function):

@@ -130,94 +130,86 @@ at::Tensor hash_forward(const at::Tensor& x_in, const at::Tensor& table_in,
   return out;
 }
 
-// The table's gradient, one level per task: a level owns its rows, so no two tasks write the
-// same row, and within a row the sum runs corner by corner, then point by point, the order
-// of the PyTorch path's bincount.
-at::Tensor hash_backward_table(const at::Tensor& grad_in, const at::Tensor& x_in,
-                               const at::Tensor& table_in, const at::Tensor& levels,
-                               const at::Tensor& primes_in, int64_t mask) {
+// The gradients of the table and of the points, each only where asked for (an undefined
+// tensor otherwise). The table's runs one level per task: a level owns its rows, so no two
+// tasks write the same row, and within a row the sum runs corner by corner, then point by
+// point, the order of the PyTorch path's bincount. The points' runs through the trilinear
+// weights (the rows are piecewise constant in x).
+std::tuple<at::Tensor, at::Tensor> hash_backward(const at::Tensor& grad_in, const at::Tensor& x_in,
+                                                 const at::Tensor& table_in,
+                                                 const at::Tensor& levels,
+                                                 const at::Tensor& primes_in, int64_t mask,
+                                                 bool table_grad, bool points_grad) {
   const Inputs in(x_in, table_in, levels, primes_in);
   const auto& lv = in.lv;
   const int64_t N = in.N, L = in.L, F = in.F;
   const auto grad = in.gradient(grad_in);
-  auto g_table = at::zeros_like(in.table);
+  at::Tensor g_table, g_x;
   const int64_t* primes = in.primes.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_backward_table", [&] {
-    const scalar_t* xp = in.x.data_ptr<scalar_t>();
-    const scalar_t* gp = grad.data_ptr<scalar_t>();
-    scalar_t* out = g_table.data_ptr<scalar_t>();
-    at::parallel_for(0, L, 1, [&](int64_t lo, int64_t hi) {
-      std::vector<int64_t> idx(8 * N);
-      std::vector<scalar_t> w(8 * N), g(N * F);
-      int64_t ci[8];
-      scalar_t cw[8], wt[3][2];
-      for (int64_t l = lo; l < hi; ++l) {
-        for (int64_t n = 0; n < N; ++n) {
-          corners(xp + 3 * n, lv[l], primes, mask, ci, cw, wt);
-          for (int k = 0; k < 8; ++k) {
-            idx[k * N + n] = ci[k];
-            w[k * N + n] = cw[k];
-          }
-          for (int64_t f = 0; f < F; ++f) g[n * F + f] = gp[n * L * F + l * F + f];
-        }
-        for (int k = 0; k < 8; ++k)
-          for (int64_t n = 0; n < N; ++n) {
-            scalar_t* row = out + idx[k * N + n] * F;
-            const scalar_t wk = w[k * N + n];
-            for (int64_t f = 0; f < F; ++f) row[f] += wk * g[n * F + f];
-          }
-      }
-    });
-  });
-  return g_table;
-}
-
-// The points' gradient through the trilinear weights (the rows are piecewise constant in x).
-at::Tensor hash_backward_points(const at::Tensor& grad_in, const at::Tensor& x_in,
-                                const at::Tensor& table_in, const at::Tensor& levels,
-                                const at::Tensor& primes_in, int64_t mask) {
-  const Inputs in(x_in, table_in, levels, primes_in);
-  const auto& lv = in.lv;
-  const int64_t N = in.N, L = in.L, F = in.F;
-  const auto grad = in.gradient(grad_in);
-  auto g_x = at::empty_like(in.x);
-  const int64_t* primes = in.primes.data_ptr<int64_t>();
-  AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_backward_points", [&] {
+  AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_backward", [&] {
     const scalar_t* xp = in.x.data_ptr<scalar_t>();
     const scalar_t* gp = grad.data_ptr<scalar_t>();
     const scalar_t* tp = in.table.data_ptr<scalar_t>();
-    scalar_t* op = g_x.data_ptr<scalar_t>();
-    at::parallel_for(0, N, 256, [&](int64_t lo, int64_t hi) {
-      int64_t idx[8];
-      scalar_t w[8], wt[3][2];
-      for (int64_t n = lo; n < hi; ++n) {
-        scalar_t g[3] = {0, 0, 0};
-        for (int64_t l = 0; l < L; ++l) {
-          corners(xp + 3 * n, lv[l], primes, mask, idx, w, wt);
-          const scalar_t* go = gp + n * L * F + l * F;
-          scalar_t gfrac[3] = {0, 0, 0};
-          for (int k = 0; k < 8; ++k) {
-            scalar_t gw = 0;  // d loss / d w[k]
-            for (int64_t f = 0; f < F; ++f) gw += tp[idx[k] * F + f] * go[f];
-            const int c[3] = {k >> 2, (k >> 1) & 1, k & 1};
-            for (int a = 0; a < 3; ++a) {  // d w[k] / d frac_a: the other two axes' weights
-              const int a1 = (a + 1) % 3, a2 = (a + 2) % 3;
-              gfrac[a] += (c[a] ? gw : -gw) * (wt[a1][c[a1]] * wt[a2][c[a2]]);
+    if (table_grad) {
+      g_table = at::zeros_like(in.table);
+      scalar_t* out = g_table.data_ptr<scalar_t>();
+      at::parallel_for(0, L, 1, [&](int64_t lo, int64_t hi) {
+        std::vector<int64_t> idx(8 * N);
+        std::vector<scalar_t> w(8 * N), g(N * F);
+        int64_t ci[8];
+        scalar_t cw[8], wt[3][2];
+        for (int64_t l = lo; l < hi; ++l) {
+          for (int64_t n = 0; n < N; ++n) {
+            corners(xp + 3 * n, lv[l], primes, mask, ci, cw, wt);
+            for (int k = 0; k < 8; ++k) {
+              idx[k * N + n] = ci[k];
+              w[k * N + n] = cw[k];
             }
+            for (int64_t f = 0; f < F; ++f) g[n * F + f] = gp[n * L * F + l * F + f];
           }
-          for (int a = 0; a < 3; ++a) g[a] += gfrac[a] * static_cast<scalar_t>(lv[l].res);
+          for (int k = 0; k < 8; ++k)
+            for (int64_t n = 0; n < N; ++n) {
+              scalar_t* row = out + idx[k * N + n] * F;
+              const scalar_t wk = w[k * N + n];
+              for (int64_t f = 0; f < F; ++f) row[f] += wk * g[n * F + f];
+            }
         }
-        for (int a = 0; a < 3; ++a) op[3 * n + a] = g[a];
-      }
-    });
+      });
+    }
+    if (points_grad) {
+      g_x = at::empty_like(in.x);
+      scalar_t* op = g_x.data_ptr<scalar_t>();
+      at::parallel_for(0, N, 256, [&](int64_t lo, int64_t hi) {
+        int64_t idx[8];
+        scalar_t w[8], wt[3][2];
+        for (int64_t n = lo; n < hi; ++n) {
+          scalar_t g[3] = {0, 0, 0};
+          for (int64_t l = 0; l < L; ++l) {
+            corners(xp + 3 * n, lv[l], primes, mask, idx, w, wt);
+            const scalar_t* go = gp + n * L * F + l * F;
+            scalar_t gfrac[3] = {0, 0, 0};
+            for (int k = 0; k < 8; ++k) {
+              scalar_t gw = 0;  // d loss / d w[k]
+              for (int64_t f = 0; f < F; ++f) gw += tp[idx[k] * F + f] * go[f];
+              const int c[3] = {k >> 2, (k >> 1) & 1, k & 1};
+              for (int a = 0; a < 3; ++a) {  // d w[k] / d frac_a: the other two axes' weights
+                const int a1 = (a + 1) % 3, a2 = (a + 2) % 3;
+                gfrac[a] += (c[a] ? gw : -gw) * (wt[a1][c[a1]] * wt[a2][c[a2]]);
+              }
+            }
+            for (int a = 0; a < 3; ++a) g[a] += gfrac[a] * static_cast<scalar_t>(lv[l].res);
+          }
+          for (int a = 0; a < 3; ++a) op[3 * n + a] = g[a];
+        }
+      });
+    }
   });
-  return g_x;
+  return {g_table, g_x};
 }
 
 }  // namespace
 
 TORCH_LIBRARY(nacr_hashgrid, m) {
   m.def("forward", &hash_forward);
-  m.def("backward_table", &hash_backward_table);
-  m.def("backward_points", &hash_backward_points);
+  m.def("backward", &hash_backward);
 }
