@@ -192,6 +192,27 @@ def test_hash_grid_choice_is_read_from_the_environment(monkeypatch):
         nerf_encoding._kernel()
 
 
+def test_hash_grid_falls_back_to_pytorch_when_the_kernel_cannot_build(monkeypatch, caplog):
+    from torch.utils import cpp_extension
+
+    def no_compiler(**kwargs):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(cpp_extension, "load", no_compiler)
+    monkeypatch.setattr(
+        nerf_encoding, "_kernel", functools.cache(nerf_encoding._kernel.__wrapped__)
+    )
+    monkeypatch.delenv("NACR_HASHGRID", raising=False)
+    with caplog.at_level("WARNING", logger="nacr"):
+        assert nerf_encoding._kernel() is None
+    assert "C++ kernel not built (RuntimeError: no C++ compiler); using PyTorch" in caplog.text
+    torch.manual_seed(0)
+    enc = nerf.HashEncoding(6, 2, 10, 4, 96).double()
+    x = torch.rand(50, 3, dtype=torch.float64)
+    ref = _hash_encoding_reference(enc.table.detach(), x, 6, 10, 4, 96)
+    assert torch.allclose(enc(x), ref, atol=1e-12)  # the PyTorch path's values
+
+
 def test_table_gradient_bincount_and_index_add_agree():
     """The CPU (bincount) and CUDA (index_add_) routes of the table gradient, both on CPU."""
     g = torch.Generator().manual_seed(0)
