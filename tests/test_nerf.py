@@ -100,13 +100,21 @@ def _hash_encoding_reference(table, x_N3, levels, log2_table, base_res, max_res)
     return torch.cat(out, 1)
 
 
+def _kernel_or_skip():
+    """torch.ops.nacr_hashgrid, or the test skips, saying why."""
+    ops = nerf_encoding._kernel()
+    if ops is None:
+        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    return ops
+
+
 @pytest.fixture(params=["cpp", "torch"])
 def hash_impl(request, monkeypatch):
     """Each test that takes it runs on the C++ kernel and on the PyTorch path."""
     if request.param == "torch":
         monkeypatch.setattr(nerf_encoding, "_kernel", lambda: None)
-    elif nerf_encoding._kernel() is None:
-        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    else:
+        _kernel_or_skip()
     return request.param
 
 
@@ -136,8 +144,7 @@ def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):
     kernel sums in the PyTorch path's order), the points' gradient equal up to rounding. The
     point count is a multiple of 64 as the fit's batches are: PyTorch's vectorised sum takes
     another order in a shorter tail."""
-    if nerf_encoding._kernel() is None:
-        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    ops = _kernel_or_skip()
     torch.manual_seed(0)
     enc = nerf.HashEncoding(8, 2, 14, 16, 512)  # 3 dense levels, 5 hashed
     with torch.no_grad():
@@ -146,7 +153,7 @@ def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):
     x[:3] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [0.5, 1, 0]])
     weights = torch.randn(4096, 16)
     got = []
-    for kernel in (nerf_encoding._kernel(), None):
+    for kernel in (ops, None):
         monkeypatch.setattr(nerf_encoding, "_kernel", lambda k=kernel: k)
         xg = x.clone().requires_grad_(True)
         enc.table.grad = None
@@ -161,8 +168,7 @@ def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):
 
 def test_hash_kernel_keeps_rows_in_range_for_non_finite_points():
     """A NaN or infinite point gives non-finite features, never a read outside the table."""
-    if nerf_encoding._kernel() is None:
-        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
+    _kernel_or_skip()
     enc = nerf.HashEncoding(4, 2, 10, 4, 64)
     x = torch.tensor([[float("nan"), 0.5, 0.5], [0.5, float("inf"), 0.5], [0.2, 0.3, 0.4]])
     y = enc(x)
@@ -171,10 +177,9 @@ def test_hash_kernel_keeps_rows_in_range_for_non_finite_points():
 
 
 def test_hash_kernel_refuses_inputs_of_the_wrong_shape():
-    if nerf_encoding._kernel() is None:
-        pytest.skip("the hash grid's C++ kernel did not build here (see the log's warning)")
-    enc, ops = nerf.HashEncoding(4, 2, 10, 4, 64), nerf_encoding._kernel()
-    args = (enc.levels, enc.primes.long(), enc.mask)
+    ops = _kernel_or_skip()
+    enc = nerf.HashEncoding(4, 2, 10, 4, 64)
+    args = (enc.levels, enc.primes, enc.mask)
     with pytest.raises(RuntimeError, match=r"points must be \(N, 3\)"):
         ops.forward(torch.rand(5, 2), enc.table.detach(), *args)
     with pytest.raises(RuntimeError, match="gradient must be"):

@@ -64,10 +64,10 @@ class _Fused(torch.autograd.Function):
     def backward(ctx, grad):
         table, x, levels, primes = ctx.saved_tensors
         need_table, need_x = ctx.needs_input_grad[:2]
-        g_table, g_x = _kernel().backward(
+        g_table, g_x = _kernel().backward(  # None where not asked for
             grad, x, table, levels, primes, ctx.mask, need_table, need_x
         )
-        return (g_table if need_table else None), (g_x if need_x else None), None, None, None
+        return g_table, g_x, None, None, None
 
 
 class _Interp(torch.autograd.Function):
@@ -176,7 +176,7 @@ class HashEncoding(nn.Module):
         t = self.table
         fused = x_N3.device.type == "cpu" and x_N3.dtype == t.dtype
         if fused and t.dtype in (torch.float32, torch.float64) and _kernel() is not None:
-            return _Fused.apply(t, x_N3, self.levels, self.primes.long(), self.mask)
+            return _Fused.apply(t, x_N3, self.levels, self.primes, self.mask)
         x_3N = x_N3.t().contiguous()
         parts = []
         if len(self.res_d):

@@ -4,8 +4,8 @@
 // tensors and gathering one feature column at a time. Arithmetic and summation order follow
 // encoding.py's PyTorch path, so both give the same values (tests/test_nerf.py).
 //
-// levels: (L, 3) int64 rows (resolution, row offset, dense); primes: (3,) int64, already
-// reduced by the table mask. Dense levels index (x, y, z) row-major; hashed levels XOR the
+// levels: (L, 3) int64 rows (resolution, row offset, dense); primes: (3,) int32, already
+// reduced by the table mask (HashEncoding's own buffer). Dense levels index (x, y, z) row-major; hashed levels XOR the
 // per-axis hashes (a (p & m)) & m, which equals the usual (a p) & m without overflow.
 
 #include <ATen/ATen.h>
@@ -75,6 +75,7 @@ inline void corners(const T* x, const Level& lv, const int64_t* primes, int64_t 
 // One call's inputs, checked and made contiguous.
 struct Inputs {
   at::Tensor x, table, primes;
+  int64_t prime[3];
   std::vector<Level> lv;
   int64_t N, L, F;
 
@@ -86,7 +87,9 @@ struct Inputs {
     TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "points must be (N, 3)");
     TORCH_CHECK(table.dim() == 2 && table.scalar_type() == x.scalar_type(),
                 "table must be (rows, F) of the points' dtype");
-    TORCH_CHECK(primes.numel() == 3 && primes.scalar_type() == at::kLong, "primes: 3 int64");
+    TORCH_CHECK(primes.numel() == 3 && primes.scalar_type() == at::kInt, "primes: 3 int32");
+    const int32_t* p = primes.data_ptr<int32_t>();
+    for (int a = 0; a < 3; ++a) prime[a] = p[a];
     N = x.size(0);
     L = lv.size();
     F = table.size(1);
@@ -106,7 +109,7 @@ at::Tensor hash_forward(const at::Tensor& x_in, const at::Tensor& table_in,
   const auto& lv = in.lv;
   const int64_t N = in.N, L = in.L, F = in.F;
   auto out = at::empty({N, L * F}, in.x.options());
-  const int64_t* primes = in.primes.data_ptr<int64_t>();
+  const int64_t* primes = in.prime;
   AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_forward", [&] {
     const scalar_t* xp = in.x.data_ptr<scalar_t>();
     const scalar_t* tp = in.table.data_ptr<scalar_t>();
@@ -145,7 +148,7 @@ std::tuple<at::Tensor, at::Tensor> hash_backward(const at::Tensor& grad_in, cons
   const int64_t N = in.N, L = in.L, F = in.F;
   const auto grad = in.gradient(grad_in);
   at::Tensor g_table, g_x;
-  const int64_t* primes = in.primes.data_ptr<int64_t>();
+  const int64_t* primes = in.prime;
   AT_DISPATCH_FLOATING_TYPES(in.x.scalar_type(), "hash_backward", [&] {
     const scalar_t* xp = in.x.data_ptr<scalar_t>();
     const scalar_t* gp = grad.data_ptr<scalar_t>();
