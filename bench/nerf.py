@@ -5,11 +5,14 @@ rest and the centre against the border, and its depth at those points over the s
 <out>/artifacts/<scene>/FitNerf/latest, built where there is none.
 
     python -m bench.nerf [--scenes demo fox temple_ring] [--preset cpu] [--out bench-artifacts]
-                         [--appearance] [--fit '{"log2_table_size": 16}' ... [--seed N ...]]
+                         [--appearance] [--coverage]
+                         [--fit '{"log2_table_size": 16}' ... [--seed N ...]]
 
 --appearance: also each view's right half with the mean appearance code and with a code
 fitted to its left half (`heldout.appearance_on_half`), which tells how much of the error is
 lighting the NeRF never saw.
+--coverage: also the held-out PSNR by how many mapping views see each pixel's surface
+(`heldout.psnr_by_coverage`): error where none of them looks against error where all agree.
 --fit: instead, for each variant (NerfConfig fields over the preset's) and each --seed
 (default 0), a NeRF fitted to the scene's ingest as FitNerf fits it (`tasks.nerf.fit_scene`),
 with FitNerf's held-out figures and the seconds and peak memory of the fit and those
@@ -45,7 +48,7 @@ KEYS = [
 ]
 
 
-def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
+def run(scene: str, preset: str, out, appearance=False, coverage=False) -> list[dict]:
     import pipeline
 
     art = out / "artifacts" / scene
@@ -56,10 +59,10 @@ def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
         fs = frames(art / "IngestScene" / "latest")
         train, test = fs.select("train"), fs.select("test")
         model = nerf.SceneNerf.load(art / "FitNerf" / "latest" / "nerf.pt")
+        views = training_views(fs, test), training_views(fs, train)
         per_view = heldout.evaluate(
             model,
-            training_views(fs, test),
-            training_views(fs, train),
+            *views,
             geo.scene_scale(fs.centres_N3[train]),
             presets.resolve(preset, "classical", classical.ClassicalConfig),
         )
@@ -72,10 +75,11 @@ def run(scene: str, preset: str, out, appearance: bool = False) -> list[dict]:
             pose = (K, fs.R_N33[i], fs.centres_N3[i])
             r["psnr_right_mean_code"] = heldout.right_half_psnr(model, rgb, *pose)
             r["psnr_right_fitted_code"] = heldout.fitted_code_psnr(model, rgb, *pose)
+        cover = heldout.psnr_by_coverage(model, *views) if coverage else []
     summary = {"scene": scene, "view": "all", **heldout.summary(per_view)}
     for k in ("psnr_right_mean_code", "psnr_right_fitted_code") if appearance else ():
         summary[k] = sum(r[k] for r in rows) / len(rows)
-    return [*rows, summary]
+    return [*rows, summary, *({"scene": scene, **c} for c in cover)]
 
 
 FIT_KEYS = ["scene", "variant", "seed", "steps", "fit_s", "peak_mb", "heldout_psnr"]
@@ -112,6 +116,7 @@ def fit_variants(scene: str, preset: str, out, variants: list[dict], seeds: list
 def main(argv=None) -> list[dict]:
     ap = scene_parser(__doc__)
     ap.add_argument("--appearance", action="store_true", help="fit codes on half images")
+    ap.add_argument("--coverage", action="store_true", help="PSNR by mapping views seeing")
     ap.add_argument("--fit", action="append", type=json.loads, default=None)
     ap.add_argument("--seed", type=int, action="append", default=None, help="default: 0")
     args = ap.parse_args(argv)
@@ -120,12 +125,15 @@ def main(argv=None) -> list[dict]:
         if args.fit:
             found = fit_variants(scene, args.preset, args.out, args.fit, args.seed or [0])
         else:
-            found = run(scene, args.preset, args.out, args.appearance)
+            found = run(scene, args.preset, args.out, args.appearance, args.coverage)
         for r in found:
             rows.append(r)
             print(json.dumps(r), flush=True)
     extra = ["psnr_right_mean_code", "psnr_right_fitted_code"] if args.appearance else []
-    print("\n" + table(rows, FIT_KEYS if args.fit else KEYS + extra))
+    views = [r for r in rows if "share" not in r]
+    print("\n" + table(views, FIT_KEYS if args.fit else KEYS + extra))
+    if args.coverage and not args.fit:
+        print("\n" + table([r for r in rows if "share" in r], ["scene", "views", "share", "psnr"]))
     return rows
 
 

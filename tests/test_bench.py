@@ -4,6 +4,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench import fit, nerf, npr, run
@@ -62,10 +63,17 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     assert "npr_seconds_per_query" in scaling[1] and "npr_seconds_per_query" not in scaling[2]
 
     # bench.nerf on that map's NeRF: a row per held-out view and their summary, whose
-    # mean PSNR is FitNerf's own held-out figure
-    held = nerf.main(
+    # mean PSNR is FitNerf's own held-out figure; then the pixels by the mapping views that
+    # see them, whose squared errors pool to the views' (all of one size)
+    rows = nerf.main(
         ["--out", str(tmp_path), "--scenes", "demo", "--preset", "tiny", "--appearance"]
+        + ["--coverage"]
     )
+    held = [r for r in rows if "share" not in r]
+    cover = [r for r in rows if "share" in r]
+    assert sum(r["share"] for r in cover) == pytest.approx(1.0)
+    pooled = sum(r["share"] * 10 ** (-r["psnr"] / 10) for r in cover)
+    assert pooled == pytest.approx(np.mean([10 ** (-r["psnr"] / 10) for r in held[:-1]]))
     assert [r["view"] for r in held][-1] == "all" and len(held) == 1 + 4
     assert all(math.isfinite(r["psnr_right_fitted_code"]) for r in held)
     assert held[-1]["psnr"] == pytest.approx(scene["heldout_psnr"], rel=1e-6)

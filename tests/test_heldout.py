@@ -103,3 +103,53 @@ def test_a_code_fitted_to_the_left_half_recovers_the_right_half_of_a_relit_view(
     fitted = heldout.mean_fitted_code_psnr(model, TrainingViews([rgb], [K], [R], [c], [0]))
     assert fitted > mean + 15 and fitted > 25, (mean, fitted)
     assert heldout.mean_fitted_code_psnr(model, TrainingViews([], [], [], [], [])) is None
+
+
+class _Plane:
+    """The plane z = 2 in grey, rendered exactly: a NeRF stand-in with a known surface."""
+
+    def render_image(self, K, R, c, w, h):
+        from nacr_core import geometry as geo
+
+        o, d = geo.pixel_rays(K, R, c, w, h)
+        depth = ((2.0 - o[:, 2]) / d[:, 2]).reshape(h, w)
+        return np.full((h, w, 3), 0.5), depth, np.ones((h, w))
+
+
+K_PLANE = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+A_POSE = (np.eye(3), np.zeros(3))  # looking along +z at the plane, which it sees for x in [-1, 1]
+B_POSE = (np.eye(3), np.array([1.0, 0, 0]))  # sees x in [0, 2]
+
+
+def test_views_seeing_counts_the_cameras_that_see_a_point_unhidden():
+    plane = _Plane()
+    cams = [
+        (K_PLANE, R, c, plane.render_image(K_PLANE, R, c, 100, 100)[1]) for R, c in (A_POSE, B_POSE)
+    ]
+    X = [
+        [0, 0, 2.0],  # on the plane where both see it
+        [0, 0, 1.0],  # in front of the surface both see there
+        [0, 0, 3.0],  # behind it: hidden
+        [0, 0, -1.0],  # behind both cameras
+        [10, 0, 2.0],  # outside both images
+        [1.5, 0, 2.0],  # on the plane where only B sees it
+        [np.nan, 0, 2.0],  # a ray that ended nowhere
+    ]
+    assert list(heldout.views_seeing(np.array(X), cams)) == [2, 0, 0, 0, 0, 1, 0]
+
+
+def test_psnr_by_coverage_bins_each_pixel_by_the_mapping_views_that_see_it():
+    """A held-out view at A's pose over mapping views A, B, B: its left half (x < 0) is
+    seen by A alone, its right half by all three. The left half renders 0.1 off: 20 dB."""
+    plane = _Plane()
+    real = np.full((100, 100, 3), 0.5)
+    real[:, :50] += 0.1
+    view = TrainingViews([(real * 255).astype(np.float64)], [K_PLANE], [A_POSE[0]], [A_POSE[1]])
+    poses = [A_POSE, B_POSE, B_POSE]
+    mapping = TrainingViews(
+        [np.zeros((100, 100, 3))] * 3, [K_PLANE] * 3, [R for R, _ in poses], [c for _, c in poses]
+    )
+    rows = heldout.psnr_by_coverage(plane, view, mapping)
+    assert [r["views"] for r in rows] == ["1-2", "3-5"]
+    assert [r["share"] for r in rows] == [0.5, 0.5]
+    assert rows[0]["psnr"] == pytest.approx(20.0, abs=1e-6) and rows[1]["psnr"] == 100.0

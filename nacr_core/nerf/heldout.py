@@ -168,3 +168,65 @@ def mean_fitted_code_psnr(model, views) -> float | None:
     ]
     out = [v for v in out if v is not None]
     return float(np.mean(out)) if out else None
+
+
+COVERAGE_BINS = (0, 1, 3, 6, 11, 21)
+"""Lower edges of `psnr_by_coverage`'s bins of mapping views: 0, 1-2, 3-5, 6-10, 11-20, 21+."""
+
+
+def views_seeing(X_N3, cameras, tolerance: float = 0.05) -> np.ndarray:
+    """How many of `cameras` see each point (N,): it lies in front of the camera, projects
+    inside its depth map and is no more than `tolerance` of its distance nearer or farther
+    than the depth there (not hidden behind another surface). `cameras`: (K, R
+    world_from_cam, centre, depth (h, w) along each pixel's unit ray at K)."""
+    X = np.asarray(X_N3, float)
+    n = np.zeros(len(X), int)
+    for K, R, c, depth in cameras:
+        x = (X - c) @ np.asarray(R)  # camera frame
+        z = x[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (x @ np.asarray(K).T)[:, :2] / z[:, None]
+        h, w = depth.shape
+        inside = (z > 0) & np.isfinite(uv).all(1)
+        inside &= (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        px = np.where(inside[:, None], uv, 0).astype(int)
+        dist = np.linalg.norm(X - c, axis=1)
+        with np.errstate(invalid="ignore"):
+            n += inside & (np.abs(depth[px[:, 1], px[:, 0]] - dist) <= tolerance * dist)
+    return n
+
+
+def psnr_by_coverage(model, views, mapping, shrink: int = 4) -> list[dict]:
+    """Held-out PSNR by how many mapping views see each pixel's surface: every view of
+    `views` rendered with the mean code, each pixel's point at its rendered depth counted
+    by `views_seeing` against the `mapping` views' own rendered depths (at 1/`shrink` of
+    their size). Per `COVERAGE_BINS` bin: its share of the pixels and its PSNR over them.
+    It tells error the mapping views could not have prevented (what none of them sees) from
+    error where they all agree (the fit's)."""
+    cams = []
+    for rgb, K, R, c in zip(mapping.images, mapping.K, mapping.R_world_from_cam, mapping.centres):
+        h, w = rgb.shape[:2]
+        Ks = np.diag([1 / shrink, 1 / shrink, 1.0]) @ np.asarray(K)
+        cams.append(
+            (Ks, R, np.asarray(c), model.render_image(Ks, R, c, w // shrink, h // shrink)[1])
+        )
+    se, count = np.zeros(len(COVERAGE_BINS)), np.zeros(len(COVERAGE_BINS))
+    for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres):
+        h, w = rgb.shape[:2]
+        rendered, depth, _ = model.render_image(K, R, c, w, h)
+        o, d = geo.pixel_rays(K, R, c, w, h)
+        seen = views_seeing(o + d * depth.reshape(-1, 1), cams)
+        err = ((rendered - rgb / 255.0) ** 2).mean(-1).ravel()
+        b = np.searchsorted(COVERAGE_BINS, seen, side="right") - 1
+        se += np.bincount(b, err, len(COVERAGE_BINS))
+        count += np.bincount(b, minlength=len(COVERAGE_BINS))
+    edges = [*COVERAGE_BINS[1:], None]
+    return [
+        {
+            "views": f"{lo}+" if hi is None else f"{lo}-{hi - 1}",
+            "share": float(n / count.sum()),
+            "psnr": float(-10 * np.log10(max(s / n, 1e-10))),
+        }
+        for lo, hi, s, n in zip(COVERAGE_BINS, edges, se, count)
+        if n
+    ]
