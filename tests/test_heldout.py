@@ -5,6 +5,7 @@ import pytest
 from room import AnalyticRenderer
 
 from nacr_core import classical, demo
+from nacr_core import geometry as geo
 from nacr_core.nerf import TrainingViews, heldout
 
 W, H = 192, 144
@@ -87,7 +88,6 @@ def test_a_code_fitted_to_the_left_half_recovers_the_right_half_of_a_relit_view(
     torch = pytest.importorskip("torch")
     from spheres import SPHERE_NERF
 
-    from nacr_core import geometry as geo
     from nacr_core.nerf import SceneNerf
 
     torch.manual_seed(0)
@@ -109,8 +109,6 @@ class _Plane:
     """The plane z = 2 in grey, rendered exactly: a NeRF stand-in with a known surface."""
 
     def render_image(self, K, R, c, w, h):
-        from nacr_core import geometry as geo
-
         o, d = geo.pixel_rays(K, R, c, w, h)
         depth = ((2.0 - o[:, 2]) / d[:, 2]).reshape(h, w)
         return np.full((h, w, 3), 0.5), depth, np.ones((h, w))
