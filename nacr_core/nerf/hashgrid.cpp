@@ -5,8 +5,9 @@
 // encoding.py's PyTorch path, so both give the same values (tests/test_nerf.py).
 //
 // levels: (L, 3) int64 rows (resolution, row offset, dense); primes: (3,) int32, already
-// reduced by the table mask (HashEncoding's own buffer). Dense levels index (x, y, z) row-major; hashed levels XOR the
-// per-axis hashes (a (p & m)) & m, which equals the usual (a p) & m without overflow.
+// reduced by the table mask (HashEncoding's own buffer). Dense levels index (x, y, z)
+// row-major; hashed levels XOR the per-axis hashes (a (p & m)) & m, which equals the usual
+// (a p) & m without overflow.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -74,20 +75,21 @@ inline void corners(const T* x, const Level& lv, const int64_t* primes, int64_t 
 
 // One call's inputs, checked and made contiguous.
 struct Inputs {
-  at::Tensor x, table, primes;
+  at::Tensor x, table;
   int64_t prime[3];
   std::vector<Level> lv;
   int64_t N, L, F;
 
   Inputs(const at::Tensor& x_in, const at::Tensor& table_in, const at::Tensor& levels,
          const at::Tensor& primes_in)
-      : x(x_in.contiguous()), table(table_in.contiguous()), primes(primes_in.contiguous()),
-        lv(read_levels(levels)) {
+      : x(x_in.contiguous()), table(table_in.contiguous()), lv(read_levels(levels)) {
     TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hash grid kernel: CPU tensors");
     TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "points must be (N, 3)");
     TORCH_CHECK(table.dim() == 2 && table.scalar_type() == x.scalar_type(),
                 "table must be (rows, F) of the points' dtype");
-    TORCH_CHECK(primes.numel() == 3 && primes.scalar_type() == at::kInt, "primes: 3 int32");
+    TORCH_CHECK(primes_in.numel() == 3 && primes_in.scalar_type() == at::kInt,
+                "primes: 3 int32");
+    const auto primes = primes_in.contiguous();
     const int32_t* p = primes.data_ptr<int32_t>();
     for (int a = 0; a < 3; ++a) prime[a] = p[a];
     N = x.size(0);

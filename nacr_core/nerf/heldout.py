@@ -182,10 +182,11 @@ def views_seeing(X_N3, cameras, tolerance: float = 0.05) -> np.ndarray:
     X = np.asarray(X_N3, float)
     n = np.zeros(len(X), int)
     for K, R, c, depth in cameras:
-        x = (X - c) @ np.asarray(R)  # camera frame
+        P = geo.projection_matrix(K, R, c)
+        x = X @ P[:, :3].T + P[:, 3]  # (u z, v z, z): z the depth along the optical axis
         z = x[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = (x @ np.asarray(K).T)[:, :2] / z[:, None]
+            uv = x[:, :2] / z[:, None]
         h, w = depth.shape
         inside = (z > 0) & np.isfinite(uv).all(1)
         inside &= (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
