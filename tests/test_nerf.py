@@ -120,7 +120,7 @@ def hash_impl(request, monkeypatch):
 
 def test_hash_encoding_matches_a_corner_by_corner_reference(hash_impl):
     torch.manual_seed(0)
-    args = (6, 2, 10, 4, 96)  # levels 0-2 dense, 3-5 hashed into 2^10 rows
+    args = (6, 2, 10, 4, 96)  # levels 0-1 dense, 2-5 hashed into 2^10 rows
     enc = nerf.HashEncoding(*args).double()
     with torch.no_grad():
         enc.table.normal_()
@@ -137,6 +137,23 @@ def test_hash_encoding_matches_a_corner_by_corner_reference(hash_impl):
     assert torch.allclose(enc.table.grad, table.grad, atol=1e-10)
     assert torch.allclose(x_grad, x.grad, atol=1e-9)  # through the trilinear weights
     assert (table.grad != 0).sum() > 1000  # the gradient reaches many rows
+
+
+def test_grid_decay_is_the_sum_over_levels_of_each_levels_mean_square():
+    """Level l's rows all l + 1: the decay is sum_l (l + 1)^2, however many rows each level
+    has (2 dense levels of (r + 1)^3 rows, 4 hashed of 2^10); the model sums its field's and
+    its proposals' grids."""
+    enc = nerf.HashEncoding(6, 2, 10, 4, 96)
+    with torch.no_grad():
+        for level, (start, rows) in enumerate(enc.level_rows):
+            enc.table[start : start + rows] = level + 1.0
+    assert [r for _, r in enc.level_rows] == [5**3, 8**3] + [2**10] * 4
+    model = nerf.SceneNerf(nerf.NerfConfig(), 2)
+    with torch.no_grad():
+        assert float(enc.decay()) == pytest.approx(sum((lv + 1) ** 2 for lv in range(6)))
+        parts = [model.enc.decay()] + [p.enc.decay() for p in model.proposals]
+        assert float(model.grid_decay()) == pytest.approx(float(sum(parts)))
+        assert float(model.grid_decay()) > 0
 
 
 def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):

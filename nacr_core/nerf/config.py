@@ -81,6 +81,9 @@ class NerfConfig:
     transmittance (1 - opacity) shows is one learned RGB colour instead of black, so that a
     plain backdrop of any colour (a white sheet, a grey wall) is explained by empty space
     rather than by floaters in front of the object."""
+    grid_decay: float = 0.0
+    """Weight of the hash grids' normalised weight decay (`HashEncoding.decay`, summed over
+    the field's and the proposals' grids; 0: off)."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

@@ -147,6 +147,13 @@ class HashEncoding(nn.Module):
         self.register_buffer("levels", levels_L3, persistent=False)  # the kernel's view
         self.table = nn.Parameter(torch.empty(int(sum(sizes)), features).uniform_(-1e-4, 1e-4))
         self.out_dim = levels * features
+        self.level_rows = [(int(o), int(n)) for o, n in zip(offsets, sizes)]
+
+    def decay(self) -> torch.Tensor:
+        """The sum over levels of the level's mean squared feature: Zip-NeRF's normalised
+        weight decay, which costs a coarse level's few entries as much as a fine level's
+        many, so that detail only a few views constrain must pay for itself."""
+        return sum((self.table[o : o + n] ** 2).mean() for o, n in self.level_rows)
 
     def _level_group(self, x_3N, res_L, off_L, dense: bool):
         """(F, L, N) features of the levels res_L at points x (3, N)."""

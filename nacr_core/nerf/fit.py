@@ -205,6 +205,8 @@ def fit(
             loss = loss + config.depth_weight * depth_loss(out["t"][B:], out["weights"][B:], z)
         if config.opacity_weight > 0:
             loss = loss + config.opacity_weight * out["acc"][:B].mean()
+        if config.grid_decay > 0:
+            loss = loss + config.grid_decay * model.grid_decay()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

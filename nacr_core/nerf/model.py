@@ -68,6 +68,10 @@ class SceneNerf(nn.Module):
             ]
         )
 
+    def grid_decay(self) -> torch.Tensor:
+        """`HashEncoding.decay` of the field's grid and the proposals' grids together."""
+        return self.enc.decay() + sum(p.enc.decay() for p in self.proposals)
+
     # -- appearance
     def appearance_codes(self, appearance, n: int) -> torch.Tensor:
         """None: the mean embedding; int or (n,) long tensor: those images'; float: codes."""
