@@ -140,20 +140,20 @@ def test_hash_encoding_matches_a_corner_by_corner_reference(hash_impl):
 
 
 def test_grid_decay_is_the_sum_over_levels_of_each_levels_mean_square():
-    """Level l's rows all l + 1: the decay is sum_l (l + 1)^2, however many rows each level
-    has (2 dense levels of (r + 1)^3 rows, 4 hashed of 2^10); the model sums its field's and
-    its proposals' grids."""
-    enc = nerf.HashEncoding(6, 2, 10, 4, 96)
+    """Level l's entries all l + 1: the decay is sum_l (l + 1)^2 and its gradient on each of
+    level l's entries 2 (l + 1) / entries_l, however many rows each level has (2 dense
+    levels of (r + 1)^3 rows, 4 hashed of 2^10; 2 features a row)."""
+    enc = nerf.HashEncoding(6, 2, 10, 4, 96).double()
     with torch.no_grad():
         for level, (start, rows) in enumerate(enc.level_rows):
             enc.table[start : start + rows] = level + 1.0
     assert [r for _, r in enc.level_rows] == [5**3, 8**3] + [2**10] * 4
-    model = nerf.SceneNerf(nerf.NerfConfig(), 2)
-    with torch.no_grad():
-        assert float(enc.decay()) == pytest.approx(sum((lv + 1) ** 2 for lv in range(6)))
-        parts = [model.enc.decay()] + [p.enc.decay() for p in model.proposals]
-        assert float(model.grid_decay()) == pytest.approx(float(sum(parts)))
-        assert float(model.grid_decay()) > 0
+    decay = enc.decay()
+    decay.backward()
+    assert float(decay.detach()) == pytest.approx(sum((lv + 1) ** 2 for lv in range(6)))
+    for level, (start, rows) in enumerate(enc.level_rows):
+        expected = torch.full((rows, 2), 2 * (level + 1) / (2 * rows), dtype=torch.float64)
+        assert torch.allclose(enc.table.grad[start : start + rows], expected)
 
 
 def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):
