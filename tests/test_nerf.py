@@ -156,6 +156,21 @@ def test_grid_decay_is_the_sum_over_levels_of_each_levels_mean_square():
         assert torch.allclose(enc.table.grad[start : start + rows], expected)
 
 
+def test_appearance_spread_is_the_codes_mean_squared_distance_from_their_mean():
+    """Three codes of 2 values, (0, 0), (3, 0) and (0, 6): mean (1, 2), squared distances
+    5, 8 and 17, so the spread is 10 and its gradient on code i is 2 (e_i - mean) / 3 (the
+    mean's own gradient sums to zero over the codes)."""
+    model = nerf.SceneNerf(dataclasses.replace(SPHERE_NERF, appearance_dim=2), 3).double()
+    codes = torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 6.0]], dtype=torch.float64)
+    with torch.no_grad():
+        model.appearance.weight.copy_(codes)
+    spread = model.appearance_spread()
+    spread.backward()
+    assert float(spread.detach()) == pytest.approx(10.0)
+    expected = 2 * (codes - torch.tensor([1.0, 2.0], dtype=torch.float64)) / 3
+    assert torch.allclose(model.appearance.weight.grad, expected)
+
+
 def test_hash_kernel_gives_the_pytorch_paths_values_to_the_bit(monkeypatch):
     """float32 at the `cpu` preset's sizes: features and the table's gradient identical (the
     kernel sums in the PyTorch path's order), the points' gradient equal up to rounding. The

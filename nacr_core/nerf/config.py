@@ -84,6 +84,10 @@ class NerfConfig:
     grid_decay: float = 0.0
     """Weight of the hash grids' normalised weight decay (`HashEncoding.decay`, summed over
     the field's and the proposals' grids; 0: off)."""
+    appearance_spread: float = 0.0
+    """Weight of the appearance codes' spread (`SceneNerf.appearance_spread`: their mean
+    squared distance from the mean code; 0: off), so that images differ in code only as far
+    as their colours need and the mean code renders what they share."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

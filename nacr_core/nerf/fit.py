@@ -207,6 +207,8 @@ def fit(
             loss = loss + config.opacity_weight * out["acc"][:B].mean()
         if config.grid_decay > 0:
             loss = loss + config.grid_decay * model.grid_decay()
+        if config.appearance_spread > 0:
+            loss = loss + config.appearance_spread * model.appearance_spread()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

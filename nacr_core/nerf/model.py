@@ -73,6 +73,11 @@ class SceneNerf(nn.Module):
         return self.enc.decay() + sum(p.enc.decay() for p in self.proposals)
 
     # -- appearance
+    def appearance_spread(self) -> torch.Tensor:
+        """The per-image codes' mean squared distance from their mean code."""
+        emb = self.appearance.weight
+        return (emb - emb.mean(0)).square().sum(1).mean()
+
     def appearance_codes(self, appearance, n: int) -> torch.Tensor:
         """None: the mean embedding; int or (n,) long tensor: those images'; float: codes."""
         emb = self.appearance.weight
