@@ -142,7 +142,8 @@ def test_hash_encoding_matches_a_corner_by_corner_reference(hash_impl):
 def test_grid_decay_is_the_sum_over_levels_of_each_levels_mean_square():
     """Level l's entries all l + 1: the decay is sum_l (l + 1)^2 and its gradient on each of
     level l's entries 2 (l + 1) / entries_l, however many rows each level has (2 dense
-    levels of (r + 1)^3 rows, 4 hashed of 2^10; 2 features a row)."""
+    levels of (r + 1)^3 rows, 4 hashed of 2^10; 2 features a row); the model sums its
+    field's and its proposals' grids."""
     enc = nerf.HashEncoding(6, 2, 10, 4, 96).double()
     with torch.no_grad():
         for level, (start, rows) in enumerate(enc.level_rows):
@@ -154,6 +155,11 @@ def test_grid_decay_is_the_sum_over_levels_of_each_levels_mean_square():
     for level, (start, rows) in enumerate(enc.level_rows):
         expected = torch.full((rows, 2), 2 * (level + 1) / (2 * rows), dtype=torch.float64)
         assert torch.allclose(enc.table.grad[start : start + rows], expected)
+    model = nerf.SceneNerf(nerf.NerfConfig(), 2)
+    with torch.no_grad():
+        parts = [model.enc.decay()] + [p.enc.decay() for p in model.proposals]
+        assert float(model.grid_decay()) == pytest.approx(float(sum(parts)))
+        assert float(model.grid_decay()) > 0
 
 
 def test_appearance_spread_is_the_codes_mean_squared_distance_from_their_mean():
