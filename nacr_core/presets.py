@@ -18,8 +18,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
         # exactly such keypoints with this depth (Sparse depth); a small opacity weight and
         # a learned background colour clear floaters in front of an object's plain backdrop
-        # (Held-out NeRF error); past 320 mapping images the steps grow with their square
-        # root (Scaling)
+        # (Held-out NeRF error); the appearance codes held near their mean, which held-out
+        # views render with (Held-out NeRF error); past 320 mapping images the steps grow
+        # with their square root (Scaling)
         "nerf": {
             "steps": 2500,
             "steps_frames": 320,
@@ -28,6 +29,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             "depth_weight": 1.0,
             "opacity_weight": 0.003,
             "learned_background": True,
+            "appearance_spread": 0.003,
         },
         # novel views between neighbouring mapping poses, not turned away from the capture
         # as the paper's rule turns them (Scene coordinates, seed ensembles and views between
