@@ -17,10 +17,10 @@ PRESETS: dict[str, dict[str, dict]] = {
         "demo": {"width": 192, "height": 144},
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
         # exactly such keypoints with this depth (Sparse depth); a small opacity weight and
-        # a learned background colour clear floaters in front of an object's plain backdrop
-        # (Held-out NeRF error); the appearance codes held near their mean, which held-out
-        # views render with (Held-out NeRF error); past 320 mapping images the steps grow
-        # with their square root (Scaling)
+        # a learned background colour clear floaters in front of an object's plain backdrop,
+        # and the appearance codes are held near their mean, which held-out views render
+        # with (Held-out NeRF error); past 320 mapping images the steps grow with their
+        # square root (Scaling)
         "nerf": {
             "steps": 2500,
             "steps_frames": 320,
