@@ -60,11 +60,13 @@ def run(scene: str, preset: str, out, appearance=False, coverage=False) -> list[
         train, test = fs.select("train"), fs.select("test")
         model = nerf.SceneNerf.load(art / "FitNerf" / "latest" / "nerf.pt")
         views = training_views(fs, test), training_views(fs, train)
+        renders = heldout.render_views(model, views[0])
         per_view = heldout.evaluate(
             model,
             *views,
             geo.scene_scale(fs.centres_N3[train]),
             presets.resolve(preset, "classical", classical.ClassicalConfig),
+            renders,
         )
         rows = [
             {"scene": scene, "view": fs.frame_ids[i], **{k: v for k, v in p.items() if k in KEYS}}
@@ -75,7 +77,7 @@ def run(scene: str, preset: str, out, appearance=False, coverage=False) -> list[
             pose = (K, fs.R_N33[i], fs.centres_N3[i])
             r["psnr_right_mean_code"] = heldout.right_half_psnr(model, rgb, *pose)
             r["psnr_right_fitted_code"] = heldout.fitted_code_psnr(model, rgb, *pose)
-        cover = heldout.psnr_by_coverage(model, *views) if coverage else []
+        cover = heldout.psnr_by_coverage(model, *views, renders=renders) if coverage else []
     summary = {"scene": scene, "view": "all", **heldout.summary(per_view)}
     for k in ("psnr_right_mean_code", "psnr_right_fitted_code") if appearance else ():
         summary[k] = sum(r[k] for r in rows) / len(rows)

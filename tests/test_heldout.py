@@ -151,3 +151,7 @@ def test_psnr_by_coverage_bins_each_pixel_by_the_mapping_views_that_see_it():
     assert [r["views"] for r in rows] == ["1-2", "3-5"]
     assert [r["share"] for r in rows] == [0.5, 0.5]
     assert rows[0]["psnr"] == pytest.approx(20.0, abs=1e-6) and rows[1]["psnr"] == 100.0
+    # renders handed in are what it compares: the real image as its own render is exact
+    (depth,) = [d for _, d in heldout.render_views(plane, view)]
+    exact = heldout.psnr_by_coverage(plane, view, mapping, renders=[(real, depth)])
+    assert [r["psnr"] for r in exact] == [100.0, 100.0]

@@ -85,14 +85,25 @@ def view_errors(rendered_rgb, depth_hw, real_rgb, uv_M2, X_M3, centre_3, scale: 
     return out
 
 
-def evaluate(model, views, mapping, scale: float, config) -> list[dict]:
+def render_views(model, views) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(colour, depth) of every view of `views` at its own size, with the mean appearance
+    code: what `evaluate` and `psnr_by_coverage` compare, rendered once for both."""
+    return [
+        model.render_image(K, R, c, rgb.shape[1], rgb.shape[0])[:2]
+        for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres)
+    ]
+
+
+def evaluate(model, views, mapping, scale: float, config, renders=None) -> list[dict]:
     """`view_errors` of every view of `views` (a TrainingViews at the NeRF's resolution,
     with their true poses) against points triangulated with the `mapping` views (`config`:
-    a ClassicalConfig), each rendered once with the mean appearance code."""
+    a ClassicalConfig), each rendered once with the mean appearance code (or `renders`, those
+    of `render_views`)."""
+    renders = render_views(model, views) if renders is None else renders
     out = []
-    for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres):
-        h, w = rgb.shape[:2]
-        rendered, depth, _ = model.render_image(K, R, c, w, h)
+    for rgb, K, R, c, (rendered, depth) in zip(
+        views.images, views.K, views.R_world_from_cam, views.centres, renders
+    ):
         uv, X = seen_points(rgb, K, R, np.asarray(c), mapping, scale, config)
         out.append(view_errors(rendered, depth, rgb / 255.0, uv, X, np.asarray(c), scale))
     return out
@@ -197,13 +208,13 @@ def views_seeing(X_N3, cameras, tolerance: float = 0.05) -> np.ndarray:
     return n
 
 
-def psnr_by_coverage(model, views, mapping, shrink: int = 4) -> list[dict]:
+def psnr_by_coverage(model, views, mapping, shrink: int = 4, renders=None) -> list[dict]:
     """Held-out PSNR by how many mapping views see each pixel's surface: every view of
-    `views` rendered with the mean code, each pixel's point at its rendered depth counted
-    by `views_seeing` against the `mapping` views' own rendered depths (at 1/`shrink` of
-    their size). Per `COVERAGE_BINS` bin: its share of the pixels and its PSNR over them.
-    It tells error the mapping views could not have prevented (what none of them sees) from
-    error where they all agree (the fit's)."""
+    `views` rendered with the mean code (or `renders`, those of `render_views`), each
+    pixel's point at its rendered depth counted by `views_seeing` against the `mapping`
+    views' own rendered depths (at 1/`shrink` of their size). Per `COVERAGE_BINS` bin: its
+    share of the pixels and its PSNR over them. It tells error the mapping views could not
+    have prevented (what none of them sees) from error where they all agree (the fit's)."""
     cams = []
     for rgb, K, R, c in zip(mapping.images, mapping.K, mapping.R_world_from_cam, mapping.centres):
         h, w = rgb.shape[:2]
@@ -212,9 +223,11 @@ def psnr_by_coverage(model, views, mapping, shrink: int = 4) -> list[dict]:
             (Ks, R, np.asarray(c), model.render_image(Ks, R, c, w // shrink, h // shrink)[1])
         )
     se, count = np.zeros(len(COVERAGE_BINS)), np.zeros(len(COVERAGE_BINS))
-    for rgb, K, R, c in zip(views.images, views.K, views.R_world_from_cam, views.centres):
+    renders = render_views(model, views) if renders is None else renders
+    for rgb, K, R, c, (rendered, depth) in zip(
+        views.images, views.K, views.R_world_from_cam, views.centres, renders
+    ):
         h, w = rgb.shape[:2]
-        rendered, depth, _ = model.render_image(K, R, c, w, h)
         o, d = geo.pixel_rays(K, R, c, w, h)
         seen = views_seeing(o + d * depth.reshape(-1, 1), cams)
         err = ((rendered - rgb / 255.0) ** 2).mean(-1).ravel()
