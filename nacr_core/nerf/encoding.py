@@ -37,8 +37,8 @@ def _kernel():
         from torch.utils import cpp_extension
 
         # No -march=native: the kernel is bound by gathers from random table rows, and the
-        # flag measured no faster (bench.hashgrid's encodings), while a build for one CPU
-        # would break in an extension cache that machines of another kind share.
+        # flag measured no faster on the field's encoding at `cpu` sizes, while a build for
+        # one CPU would break in an extension cache that machines of another kind share.
         cpp_extension.load(
             name="nacr_hashgrid",
             sources=[str(Path(__file__).with_name("hashgrid.cpp"))],
