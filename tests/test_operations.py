@@ -103,6 +103,29 @@ def test_two_concurrent_runs_build_each_stage_once(roots):
         assert not [p for p in stage_dir.iterdir() if p.name.startswith(".tmp")]
 
 
+def test_a_failed_run_exits_with_the_configured_code_from_any_folder(roots, tmp_path):
+    """Luigi reads luigi.cfg from the working folder or from LUIGI_CONFIG_PATH (README,
+    Configuration); its [retcode] makes a failed stage exit 30 wherever cron starts it."""
+    data, art = roots
+    demo.generate(data / "demo", TINY_DEMO)
+    img = sorted((data / "demo" / "train" / "rgb").iterdir())[2]
+    img.write_bytes(b"")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    for cwd, extra in ((REPO, {}), (elsewhere, {"LUIGI_CONFIG_PATH": str(REPO / "luigi.cfg")})):
+        r = subprocess.run(
+            luigi_cmd("IngestScene", "--scene", "demo"),
+            cwd=cwd,
+            env=env_for(data, art, **extra),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert r.returncode == 30, r.stdout + r.stderr
+        assert f"{img}: image file is empty (0 bytes)" in r.stdout + r.stderr
+    assert latest(art / "demo", "IngestScene") is None
+
+
 def test_sigkill_mid_stage_then_resume(roots):
     data, art = roots
     env = env_for(data, art)
