@@ -100,6 +100,9 @@ def test_a_code_fitted_to_the_left_half_recovers_the_right_half_of_a_relit_view(
     relit = torch.full((SPHERE_NERF.appearance_dim,), 1.5)
     rgb = (model.render_image(K, R, c, 32, 24, relit)[0] * 255).round().astype(np.uint8)
     mean = heldout.right_half_psnr(model, rgb, K, R, c)
+    whole = model.render_image(K, R, c, 32, 24)[0]  # a render handed in is used, not redone
+    assert abs(heldout.right_half_psnr(model, rgb, K, R, c, rendered=whole) - mean) < 1e-3
+    assert heldout.right_half_psnr(model, rgb, K, R, c, rendered=rgb / 255.0) == 100.0
     fitted = heldout.mean_fitted_code_psnr(model, TrainingViews([rgb], [K], [R], [c], [0]))
     assert fitted > mean + 15 and fitted > 25, (mean, fitted)
     assert heldout.mean_fitted_code_psnr(model, TrainingViews([], [], [], [], [])) is None

@@ -154,13 +154,15 @@ def appearance_on_half(model, rgb, K_33, R_wfc_33, centre_3, steps=30, rays=1024
     return code.detach()
 
 
-def right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code=None) -> float:
-    """PSNR of the view's right half rendered with `code` (None: the mean code)."""
+def right_half_psnr(model, rgb, K_33, R_wfc_33, centre_3, code=None, rendered=None) -> float:
+    """PSNR of the view's right half rendered with `code` (None: the mean code); `rendered`:
+    the whole view already rendered with that code (`render_views`), then nothing is."""
     h, w = rgb.shape[:2]
     right = np.zeros((h, w), bool)
     right[:, w // 2 :] = True
-    out, _, _ = model.render_image(K_33, R_wfc_33, centre_3, w, h, code, mask=right)
-    return _psnr(out, rgb / 255.0, right)
+    if rendered is None:
+        rendered = model.render_image(K_33, R_wfc_33, centre_3, w, h, code, mask=right)[0]
+    return _psnr(rendered, rgb / 255.0, right)
 
 
 def fitted_code_psnr(model, rgb, K_33, R_wfc_33, centre_3) -> float | None:
