@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from . import geometry as geo
+from . import work
 from .matching import Features, extract, match, reprojects_within, retrieval_votes, solve
 
 INDEX_FIELDS = (
@@ -329,7 +330,7 @@ def build_index(nerf, view, R_N33, centres_N3, config, progress=None) -> AnchorI
         frames.append(a)
         flags.append(f)
         if progress and ((j + 1) % 10 == 0 or j + 1 == n):
-            progress(f"anchor index: {j + 1}/{n} frames ({time.time() - t0:.0f} s)")
+            progress(f"anchor index: {j + 1}/{n} frames {work.elapsed(t0, j + 1, n)}")
     trusted = (checks[:, 0] <= config.anchor_max_rot_deg) & (
         checks[:, 1] <= config.anchor_max_trans_rel
     )

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from . import checkpoint as ckpt
 from . import geometry as geo
+from . import work
 from .imagestack import ImageStack
 from .regressor import RayRegressor, RegressorConfig, image_tensor
 
@@ -378,7 +379,7 @@ def train(
             (progress or log.info)(
                 f"train step {step}/{config.steps} "
                 + " ".join(f"{k_} {v:.4f}" for k_, v in means.items())
-                + f" ({el:.0f} s)"
+                + f" {work.elapsed(t0, step - start + 1, config.steps - start + 1)}"
             )
         if step % ckpt.interval(config.steps) == 0 and step < config.steps:
             ckpt.save(

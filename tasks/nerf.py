@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 import data_contracts as dc
-from nacr_core import classical, datasets, nerf, novel_views, presets, quality
+from nacr_core import classical, datasets, nerf, novel_views, presets, quality, work
 from nacr_core import geometry as geo
 from nacr_core.imagestack import ImageStack
 from nacr_core.nerf import heldout
@@ -227,7 +227,7 @@ class RenderViews(_NovelViewTask):
                 views.append((f"syn{k:05d}-a0", k, view))
                 if (k + 1) % tenth == 0 or k + 1 == count:
                     self.set_progress_percentage(100 * (k + 1) // max(count, 1))
-                    log.info(f"novel views: {k + 1}/{count} ({time.time() - t0:.0f} s)")
+                    log.info(f"novel views: {k + 1}/{count} {work.elapsed(t0, k + 1, count)}")
         _write_views(out_dir, views)
         return {"views": len(views)}
 

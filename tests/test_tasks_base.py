@@ -1,10 +1,12 @@
 """The versioned-artifact base: atomic commit, version keys, no-op reruns."""
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import luigi
 import pytest
 
+from nacr_core import work
 from tasks.base import ArtifactTask
 
 CALLS: list[str] = []
@@ -344,3 +346,10 @@ def test_killed_training_stages_resume_to_the_same_weights(tmp_path, monkeypatch
         assert got.keys() == want[stage].keys()
         assert all(torch.equal(got[k], want[stage][k]) for k in got), stage
     assert t1.complete()
+
+
+def test_progress_lines_give_the_time_left_at_the_rate_so_far(monkeypatch):
+    monkeypatch.setattr(work, "time", SimpleNamespace(time=lambda: 130.0))
+    assert work.elapsed(100.0, 3, 12) == "(30 s, about 90 s left)"
+    assert work.elapsed(100.0, 12, 12) == "(30 s)"  # done: nothing left to estimate
+    assert work.elapsed(100.0, 0, 12) == "(30 s)"  # no rate yet

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import checkpoint as ckpt
+from .. import work
 from ..imagestack import ImageStack
 from .config import NerfConfig
 from .model import SceneNerf
@@ -241,7 +242,8 @@ def fit(
                     )
                 )
                 msg += f" held-out PSNR {rows[-1]['value']:.2f}"
-            (progress or log.info)(f"{msg} ({el:.0f} s)")
+            left = work.elapsed(t0, step - start + 1, config.steps - start + 1)
+            (progress or log.info)(f"{msg} {left}")
         if step % ckpt.interval(config.steps) == 0 and step < config.steps:
             ckpt.save(checkpoint, step, model, opt, sched, gen=gen.get_state(), rows=rows)
     return model.eval(), rows
