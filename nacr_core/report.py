@@ -162,7 +162,7 @@ def _cdf_axis(ax, series: dict[str, np.ndarray], thresholds, xlabel: str, styles
     ax.set_ylabel("fraction of queries")
     ax.grid(True, which="major", alpha=0.4)
     ax.grid(True, which="minor", alpha=0.15)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)  # where the curves leave room
 
 
 def _errors(run: Run, method: str, key: str) -> np.ndarray:
@@ -254,7 +254,10 @@ def plot_trajectories(run: Run) -> str:
                 fontproperties={"size": 8},
             )
         )
-    axes[0].legend(loc="upper left", fontsize=8)
+    # one legend for both views, below them, where it hides no camera
+    fig.legend(
+        *axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize=8
+    )
     return _svg(fig)
 
 
@@ -276,7 +279,7 @@ def plot_curves(logs: dict[str, list[dict]]) -> str | None:
             ax.plot(*np.array(series[k]).T, lw=1.5, label=k)
         ax.set_ylabel("loss")
         ax.set_xlabel("step")
-        ax.set_title(stage, fontsize=10)
+        ax.set_title(stage, fontsize=10, loc="left")
         ax.grid(True, alpha=0.4)
         handles, labels = ax.get_legend_handles_labels()
         if right:
@@ -293,7 +296,17 @@ def plot_curves(logs: dict[str, list[dict]]) -> str | None:
             ax2.set_ylabel("PSNR (dB)" if any("psnr" in k for k in right) else ", ".join(right))
             h2, l2 = ax2.get_legend_handles_labels()
             handles, labels = handles + h2, labels + l2
-        ax.legend(handles, labels, fontsize=8, loc="upper right")
+        # above the plot, right of the title, where it hides no curve
+        ax.legend(
+            handles,
+            labels,
+            fontsize=8,
+            loc="lower right",
+            bbox_to_anchor=(1, 1),
+            ncols=len(labels),
+            frameon=False,
+            borderaxespad=0.2,
+        )
     return _svg(fig)
 
 
