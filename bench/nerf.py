@@ -72,11 +72,11 @@ def run(scene: str, preset: str, out, appearance=False, coverage=False) -> list[
             {"scene": scene, "view": fs.frame_ids[i], **{k: v for k, v in p.items() if k in KEYS}}
             for i, p in zip(test, per_view)
         ]
-        for r, i, (mean_code, _) in zip(rows, test, renders) if appearance else ():
+        for r, i, (mean_render, _) in zip(rows, test, renders) if appearance else ():
             rgb, K = fs.nerf_view(i)
             pose = (K, fs.R_N33[i], fs.centres_N3[i])
             r["psnr_right_mean_code"] = heldout.right_half_psnr(
-                model, rgb, *pose, rendered=mean_code
+                model, rgb, *pose, rendered=mean_render
             )
             r["psnr_right_fitted_code"] = heldout.fitted_code_psnr(model, rgb, *pose)
         cover = heldout.psnr_by_coverage(model, *views, renders=renders) if coverage else []
