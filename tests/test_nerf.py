@@ -360,22 +360,6 @@ def test_ray_sampler_matches_every_pixels_ray(stacked, tmp_path):
         assert set(ids[lo:hi].tolist()) == {[3, 7][k]}
 
 
-def test_jittered_rays_pass_through_their_own_pixels_off_centre():
-    """`pixel_jitter`'s rays project back inside the pixel they were drawn for, spread over
-    its footprint rather than at its centre, and keep that pixel's colour."""
-    K, R = geo.intrinsics_matrix(30, 31, 8, 6), geo.rotation_from_axis_angle([0.3, -0.2, 0.1])
-    img = np.random.default_rng(2).integers(0, 256, (12, 16, 3), dtype=np.uint8)
-    pick = np.repeat(np.arange(12 * 16), 20)
-    gen = torch.Generator().manual_seed(0)
-    _, d, rgb, _ = nerf.TrainingViews([img], [K], [R], [np.zeros(3)]).sampler().rays(pick, gen)
-    uvw = (K @ R.T @ d.numpy().astype(np.float64).T).T
-    uv = uvw[:, :2] / uvw[:, 2:]
-    np.testing.assert_array_equal(np.floor(uv).astype(int), np.stack([pick % 16, pick // 16], 1))
-    frac = uv - np.floor(uv)
-    assert 0.2 < frac.std(0).min() and abs(frac.mean() - 0.5) < 0.05  # uniform: std 0.29
-    np.testing.assert_array_equal(rgb.numpy(), img.reshape(-1, 3)[pick] / np.float32(255))
-
-
 def test_masked_render_matches_the_full_render_on_the_mask(sphere_nerf):
     model, _, _, test = sphere_nerf
     K, R, c = test.K[0], test.R_world_from_cam[0], test.centres[0]

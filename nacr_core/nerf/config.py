@@ -88,10 +88,6 @@ class NerfConfig:
     """Weight of the appearance codes' spread (`SceneNerf.appearance_spread`: their mean
     squared distance from the mean code; 0: off), so that images differ in code only as far
     as their colours need and the mean code renders what they share."""
-    pixel_jitter: bool = False
-    """Colour rays through a uniform random point of their pixel's footprint rather than its
-    centre, so that the field learns each pixel as the average over its area that the
-    camera recorded (instant-ngp's training rays)."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

@@ -80,17 +80,14 @@ class RaySampler:
         ids = views.appearance_ids or list(range(len(views.images)))
         self.ids = np.asarray(ids, dtype=np.int64)
 
-    def rays(self, pick, jitter=None):
+    def rays(self, pick):
         """Rays of flat pixel indices `pick`: world origins (P, 3), unit directions (P, 3)
-        (float32 tensors), colours in [0, 1] (P, 3) and appearance ids (P,). Through the
-        pixels' centres, or with `jitter` (a torch Generator) through uniform random points
-        of their footprints."""
+        (float32 tensors), colours in [0, 1] (P, 3) and appearance ids (P,)."""
         pick = np.asarray(pick, dtype=np.int64)
         img = np.searchsorted(self.starts, pick, side="right") - 1
         local = pick - self.starts[img]
         w = self.width[img]
-        offset = 0.5 if jitter is None else torch.rand(len(pick), 2, generator=jitter).numpy()
-        o, d, ids = self.rays_at(img, np.stack([local % w, local // w], 1) + offset)
+        o, d, ids = self.rays_at(img, np.stack([local % w + 0.5, local // w + 0.5], 1))
         return o, d, torch.from_numpy(self.rgb[pick]).float() / 255.0, ids
 
     def rays_at(self, img, uv_P2):
@@ -182,7 +179,7 @@ def fit(
     B = config.rays_per_batch
     for step in range(start, config.steps + 1):
         pick = torch.randint(0, rays.n, (B,), generator=gen)
-        bo, bd, target, bids = rays.rays(pick.numpy(), gen if config.pixel_jitter else None)
+        bo, bd, target, bids = rays.rays(pick.numpy())
         if use_depth:  # sparse-depth rays ride in the same batch, after the colour rays
             j = torch.randint(0, len(sparse_depth[0]), (config.depth_rays,), generator=gen)
             j = j.numpy()
