@@ -183,13 +183,21 @@ class ArtifactTask(SceneParams, luigi.Task):
         out["preset"] = self.preset_name
         return out
 
+    def settings_key(self) -> dict:
+        """What of the version key the code and settings give, without the data: the stage,
+        its parameters, its resolved config and its code version. Any change to it, a config
+        field added at its default included, re-keys this stage and every one after it."""
+        return {
+            "stage": self.get_task_family(),
+            "params": self.significant_params(),
+            "config": _jsonable(self.config()),
+            "code_version": self.CODE_VERSION,
+        }
+
     def version(self) -> str:
         if getattr(self, "_version", None) is None:
             key = {
-                "stage": self.get_task_family(),
-                "params": self.significant_params(),
-                "config": _jsonable(self.config()),
-                "code_version": self.CODE_VERSION,
+                **self.settings_key(),
                 "upstream": {k: t.version() for k, t in sorted(self.upstream().items())},
                 "fingerprint": self.fingerprint(),
             }

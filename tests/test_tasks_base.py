@@ -1,11 +1,14 @@
 """The versioned-artifact base: atomic commit, version keys, no-op reruns."""
 
+import hashlib
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
 import luigi
 import pytest
 
+import pipeline
 from nacr_core import work
 from tasks.base import ArtifactTask
 
@@ -353,3 +356,32 @@ def test_progress_lines_give_the_time_left_at_the_rate_so_far(monkeypatch):
     assert work.elapsed(100.0, 3, 12) == "(30 s, about 90 s left)"
     assert work.elapsed(100.0, 12, 12) == "(30 s)"  # done: nothing left to estimate
     assert work.elapsed(100.0, 0, 12) == "(30 s)"  # no rate yet
+
+
+# sha256 of each stage's `settings_key` under the `cpu` preset, the maps of the README's
+# results table (commit 1edc280) included
+CPU_SETTINGS = {
+    "IngestScene": "3c6cf68468af",
+    "FitNerf": "871efb50d950",
+    "BuildAnchorIndex": "367600f60e05",
+    "RenderViews": "9b9f8f048adf",
+    "FilterViews": "11bddc8522aa",
+    "SelectReferenceViews": "882142865a54",
+    "TrainStage1": "5e2f018842c7",
+    "TrainStage2": "276db5d41487",
+    "LocalizeQueries": "d4fd7f75139b",
+    "RefinePoses": "4632d5ec1c4c",
+    "EvaluateScene": "6aa23c432a5e",
+}
+
+
+def test_the_cpu_preset_keeps_every_stage_key(roots):
+    """Maps keep their versions across releases unless a change means them to re-key: a
+    new config field, even at a default that behaves as before, re-keys every map from its
+    stage on and refits it at a new seed (the seed follows the version). A change that is
+    meant to re-key updates its stage's entry here."""
+    got = {}
+    for name in pipeline.STAGES:
+        key = getattr(pipeline, name)(scene="demo", preset="cpu").settings_key()
+        got[name] = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+    assert got == CPU_SETTINGS
