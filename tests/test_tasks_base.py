@@ -9,7 +9,7 @@ import luigi
 import pytest
 
 import pipeline
-from nacr_core import work
+from nacr_core import regressor, work
 from tasks.base import ArtifactTask
 
 CALLS: list[str] = []
@@ -358,8 +358,8 @@ def test_progress_lines_give_the_time_left_at_the_rate_so_far(monkeypatch):
     assert work.elapsed(100.0, 0, 12) == "(30 s)"  # no rate yet
 
 
-# sha256 of each stage's `settings_key` under the `cpu` preset, the maps of the README's
-# results table (commit 1edc280) included
+# sha256 of each stage's `settings_key` under the `cpu` preset on a CPU without native
+# bfloat16: those of the maps of the README's results table (commit 1edc280)
 CPU_SETTINGS = {
     "IngestScene": "3c6cf68468af",
     "FitNerf": "871efb50d950",
@@ -375,11 +375,13 @@ CPU_SETTINGS = {
 }
 
 
-def test_the_cpu_preset_keeps_every_stage_key(roots):
+def test_the_cpu_preset_keeps_every_stage_key(roots, monkeypatch):
     """Maps keep their versions across releases unless a change means them to re-key: a
     new config field, even at a default that behaves as before, re-keys every map from its
     stage on and refits it at a new seed (the seed follows the version). A change that is
     meant to re-key updates its stage's entry here."""
+    # `bf16: auto` resolves by the device into the training stages' keys
+    monkeypatch.setattr(regressor, "native_bf16", lambda device: False)
     got = {}
     for name in pipeline.STAGES:
         key = getattr(pipeline, name)(scene="demo", preset="cpu").settings_key()
