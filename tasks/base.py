@@ -103,6 +103,11 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def key_digest(key: dict) -> str:
+    """The 12 hex digits a version key hashes to (sha256 of its sorted JSON)."""
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def _jsonable(value):
     if dataclasses.is_dataclass(value):
         return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
@@ -201,8 +206,7 @@ class ArtifactTask(SceneParams, luigi.Task):
                 "upstream": {k: t.version() for k, t in sorted(self.upstream().items())},
                 "fingerprint": self.fingerprint(),
             }
-            digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
-            self._version = digest[:12]
+            self._version = key_digest(key)
         return self._version
 
     # ------------------------------------------------------------------ paths

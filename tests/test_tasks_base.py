@@ -1,7 +1,5 @@
 """The versioned-artifact base: atomic commit, version keys, no-op reruns."""
 
-import hashlib
-import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -10,7 +8,7 @@ import pytest
 
 import pipeline
 from nacr_core import regressor, work
-from tasks.base import ArtifactTask
+from tasks.base import ArtifactTask, key_digest
 
 CALLS: list[str] = []
 
@@ -382,8 +380,8 @@ def test_the_cpu_preset_keeps_every_stage_key(roots, monkeypatch):
     meant to re-key updates its stage's entry here."""
     # `bf16: auto` resolves by the device into the training stages' keys
     monkeypatch.setattr(regressor, "native_bf16", lambda device: False)
-    got = {}
-    for name in pipeline.STAGES:
-        key = getattr(pipeline, name)(scene="demo", preset="cpu").settings_key()
-        got[name] = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+    got = {
+        name: key_digest(getattr(pipeline, name)(scene="demo", preset="cpu").settings_key())
+        for name in pipeline.STAGES
+    }
     assert got == CPU_SETTINGS

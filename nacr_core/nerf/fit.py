@@ -242,8 +242,8 @@ def fit(
                     )
                 )
                 msg += f" held-out PSNR {rows[-1]['value']:.2f}"
-            left = work.elapsed(t0, step - start + 1, config.steps - start + 1)
-            (progress or log.info)(f"{msg} {left}")
+            timing = work.elapsed(t0, step - start + 1, config.steps - start + 1)
+            (progress or log.info)(f"{msg} {timing}")
         if step % ckpt.interval(config.steps) == 0 and step < config.steps:
             ckpt.save(checkpoint, step, model, opt, sched, gen=gen.get_state(), rows=rows)
     return model.eval(), rows
