@@ -6,7 +6,17 @@ Nerfacto's defaults (GPU). Both run the same code.
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import field, fields
+
+KEYED_WHEN_SET = "keyed_when_set"
+
+
+def option(default):
+    """A config field that enters version keys only when set to something other than
+    `default`: an option added at a default that behaves as before keeps every map's
+    version (and so its seed and figures), where an ordinary field re-keys them all."""
+    return field(default=default, metadata={KEYED_WHEN_SET: True})
+
 
 # The `cpu` comments name the section of docs/EXPERIMENTS.md with each setting's measurement.
 PRESETS: dict[str, dict[str, dict]] = {

@@ -33,7 +33,7 @@ import torch
 
 from data_contracts import ContractError, read_manifest, validate_manifest
 from nacr_core import work
-from nacr_core.presets import PRESETS
+from nacr_core.presets import KEYED_WHEN_SET, PRESETS
 
 log = logging.getLogger("nacr")
 if not log.handlers:  # progress lines of long stages reach the terminal under luigi
@@ -109,8 +109,12 @@ def key_digest(key: dict) -> str:
 
 
 def _jsonable(value):
-    if dataclasses.is_dataclass(value):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if dataclasses.is_dataclass(value):  # less the options left at their defaults
+        return {
+            f.name: _jsonable(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if not (f.metadata.get(KEYED_WHEN_SET) and getattr(value, f.name) == f.default)
+        }
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -191,7 +195,8 @@ class ArtifactTask(SceneParams, luigi.Task):
     def settings_key(self) -> dict:
         """What of the version key the code and settings give, without the data: the stage,
         its parameters, its resolved config and its code version. Any change to it, a config
-        field added at its default included, re-keys this stage and every one after it."""
+        field added at its default included (unless declared with `presets.option`), re-keys
+        this stage and every one after it."""
         return {
             "stage": self.get_task_family(),
             "params": self.significant_params(),

@@ -1,5 +1,6 @@
 """The versioned-artifact base: atomic commit, version keys, no-op reruns."""
 
+import dataclasses
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -7,7 +8,8 @@ import luigi
 import pytest
 
 import pipeline
-from nacr_core import regressor, work
+from nacr_core import presets, regressor, work
+from tasks import base
 from tasks.base import ArtifactTask, key_digest
 
 CALLS: list[str] = []
@@ -356,32 +358,89 @@ def test_progress_lines_give_the_time_left_at_the_rate_so_far(monkeypatch):
     assert work.elapsed(100.0, 0, 12) == "(30 s)"  # no rate yet
 
 
-# sha256 of each stage's `settings_key` under the `cpu` preset on a CPU without native
-# bfloat16: those of the maps of the README's results table (commit 1edc280)
-CPU_SETTINGS = {
-    "IngestScene": "3c6cf68468af",
-    "FitNerf": "871efb50d950",
-    "BuildAnchorIndex": "367600f60e05",
-    "RenderViews": "9b9f8f048adf",
-    "FilterViews": "11bddc8522aa",
-    "SelectReferenceViews": "882142865a54",
-    "TrainStage1": "5e2f018842c7",
-    "TrainStage2": "276db5d41487",
-    "LocalizeQueries": "d4fd7f75139b",
-    "RefinePoses": "4632d5ec1c4c",
-    "EvaluateScene": "6aa23c432a5e",
+# sha256 of each stage's `settings_key` under each preset on a device without native
+# bfloat16; `cpu`: those of the maps of the README's results table (commit 1edc280)
+PRESET_SETTINGS = {
+    "cpu": {
+        "IngestScene": "3c6cf68468af",
+        "FitNerf": "871efb50d950",
+        "BuildAnchorIndex": "367600f60e05",
+        "RenderViews": "9b9f8f048adf",
+        "FilterViews": "11bddc8522aa",
+        "SelectReferenceViews": "882142865a54",
+        "TrainStage1": "5e2f018842c7",
+        "TrainStage2": "276db5d41487",
+        "LocalizeQueries": "d4fd7f75139b",
+        "RefinePoses": "4632d5ec1c4c",
+        "EvaluateScene": "6aa23c432a5e",
+    },
+    "paper": {
+        "IngestScene": "ab539b2791e2",
+        "FitNerf": "4e9dbd9314fc",
+        "BuildAnchorIndex": "8466aa9529fe",
+        "RenderViews": "6f17fb66364a",
+        "FilterViews": "0c77190bf9ab",
+        "SelectReferenceViews": "e9b909f04ddd",
+        "TrainStage1": "e99af8157042",
+        "TrainStage2": "741cf330825e",
+        "LocalizeQueries": "46c4053f0b6c",
+        "RefinePoses": "2cc313863779",
+        "EvaluateScene": "9ab4a4ead738",
+    },
+    "tiny": {
+        "IngestScene": "cd6d64549fa6",
+        "FitNerf": "3066df9ebbbd",
+        "BuildAnchorIndex": "8e71776ba26d",
+        "RenderViews": "e57900b62e5b",
+        "FilterViews": "6adfb289465b",
+        "SelectReferenceViews": "89b6ffddf6a7",
+        "TrainStage1": "2ff4eeef60f0",
+        "TrainStage2": "ce1dced2cf17",
+        "LocalizeQueries": "3519cb5cdcee",
+        "RefinePoses": "5d880926ba42",
+        "EvaluateScene": "f626c6bc4613",
+    },
 }
 
 
-def test_the_cpu_preset_keeps_every_stage_key(roots, monkeypatch):
+@pytest.mark.parametrize("preset", sorted(PRESET_SETTINGS))
+def test_each_preset_keeps_every_stage_key(roots, monkeypatch, preset):
     """Maps keep their versions across releases unless a change means them to re-key: a
     new config field, even at a default that behaves as before, re-keys every map from its
-    stage on and refits it at a new seed (the seed follows the version). A change that is
-    meant to re-key updates its stage's entry here."""
+    stage on and refits it at a new seed (the seed follows the version), unless it is
+    declared with `presets.option`. A change that is meant to re-key updates its stage's
+    entry here."""
     # `bf16: auto` resolves by the device into the training stages' keys
     monkeypatch.setattr(regressor, "native_bf16", lambda device: False)
     got = {
-        name: key_digest(getattr(pipeline, name)(scene="demo", preset="cpu").settings_key())
+        name: key_digest(getattr(pipeline, name)(scene="demo", preset=preset).settings_key())
         for name in pipeline.STAGES
     }
-    assert got == CPU_SETTINGS
+    assert sorted(PRESET_SETTINGS) == sorted(presets.PRESETS)
+    assert got == PRESET_SETTINGS[preset]
+
+
+def test_an_option_enters_the_key_only_when_set():
+    """A field declared with `presets.option` keys a config only away from its default, so
+    adding one keeps every map's version; an ordinary field keys it at any value."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Inner:
+        x: int = 1
+
+    @dataclasses.dataclass(frozen=True)
+    class Before:
+        a: float = 0.5
+        inner: Inner = dataclasses.field(default_factory=Inner)
+
+    @dataclasses.dataclass(frozen=True)
+    class After(Before):
+        b: float = presets.option(0.0)
+        c: tuple = presets.option((1, 2))
+
+    before = {"a": 0.5, "inner": {"x": 1}}
+    assert base._jsonable(Before()) == before
+    assert base._jsonable(After()) == before
+    assert base._jsonable(After(b=0.25)) == {**before, "b": 0.25}
+    assert base._jsonable(After(c=(1, 3))) == {**before, "c": [1, 3]}
+    assert key_digest(base._jsonable(After(b=0.25))) != key_digest(before)
