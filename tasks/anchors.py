@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +10,7 @@ import data_contracts as dc
 from nacr_core import anchors, nerf, presets, refine
 from nacr_core import geometry as geo
 
-from .base import ArtifactTask, log
+from .base import ArtifactTask, jsonable, log
 from .common import frames
 from .ingest import IngestScene
 from .nerf import FitNerf
@@ -19,8 +18,8 @@ from .nerf import FitNerf
 
 def index_config(preset: str) -> dict:
     """The preset's RefineConfig fields that the anchor index depends on."""
-    cfg = asdict(presets.resolve(preset, "refine", refine.RefineConfig))
-    return {k: cfg[k] for k in anchors.INDEX_FIELDS}
+    cfg = jsonable(presets.resolve(preset, "refine", refine.RefineConfig))
+    return {k: cfg[k] for k in anchors.INDEX_FIELDS if k in cfg}  # options at defaults: out
 
 
 class BuildAnchorIndex(ArtifactTask):

@@ -108,17 +108,19 @@ def key_digest(key: dict) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _jsonable(value):
-    if dataclasses.is_dataclass(value):  # less the options left at their defaults
+def jsonable(value):
+    """`value` as the JSON a version key or a manifest holds: a config dataclass as its
+    fields, less the `presets.option` fields left at their defaults, which key nothing."""
+    if dataclasses.is_dataclass(value):
         return {
-            f.name: _jsonable(getattr(value, f.name))
+            f.name: jsonable(getattr(value, f.name))
             for f in dataclasses.fields(value)
             if not (f.metadata.get(KEYED_WHEN_SET) and getattr(value, f.name) == f.default)
         }
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     return str(value)
@@ -200,7 +202,7 @@ class ArtifactTask(SceneParams, luigi.Task):
         return {
             "stage": self.get_task_family(),
             "params": self.significant_params(),
-            "config": _jsonable(self.config()),
+            "config": jsonable(self.config()),
             "code_version": self.CODE_VERSION,
         }
 
@@ -298,7 +300,7 @@ class ArtifactTask(SceneParams, luigi.Task):
                 "stage": self.get_task_family(),
                 "scene": self.scene,
                 "version": self.version(),
-                "parameters": {**self.significant_params(), "config": _jsonable(self.config())},
+                "parameters": {**self.significant_params(), "config": jsonable(self.config())},
                 "upstream": {k: t.version() for k, t in sorted(self.upstream().items())},
                 "code_version": self.CODE_VERSION,
                 "started": started.isoformat(),
@@ -309,7 +311,7 @@ class ArtifactTask(SceneParams, luigi.Task):
                 "machine": machine(self.torch_device),
                 "commit": commit,
                 "packages": _package_versions(),
-                "figures": _jsonable(figures),
+                "figures": jsonable(figures),
                 "work": dict(sorted(counts.items())),
                 "files": {
                     str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}

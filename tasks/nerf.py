@@ -18,7 +18,7 @@ from nacr_core import geometry as geo
 from nacr_core.imagestack import ImageStack
 from nacr_core.nerf import heldout
 
-from .base import ArtifactTask
+from .base import ArtifactTask, jsonable
 from .common import frames, last, seed_of, write_log
 from .ingest import IngestScene
 
@@ -68,7 +68,7 @@ class FitNerf(ArtifactTask):
         # a preset that changes the triangulation keys the NeRF by it; at its defaults the
         # NeRF's config alone keys the version
         t = self.triangulation()
-        return {} if t == classical.ClassicalConfig() else {"triangulation": dataclasses.asdict(t)}
+        return {} if t == classical.ClassicalConfig() else {"triangulation": jsonable(t)}
 
     def build(self, out_dir: Path) -> dict:
         fs = frames(self.upstream_dir("IngestScene"))

@@ -439,8 +439,8 @@ def test_an_option_enters_the_key_only_when_set():
         c: tuple = presets.option((1, 2))
 
     before = {"a": 0.5, "inner": {"x": 1}}
-    assert base._jsonable(Before()) == before
-    assert base._jsonable(After()) == before
-    assert base._jsonable(After(b=0.25)) == {**before, "b": 0.25}
-    assert base._jsonable(After(c=(1, 3))) == {**before, "c": [1, 3]}
-    assert key_digest(base._jsonable(After(b=0.25))) != key_digest(before)
+    assert base.jsonable(Before()) == before
+    assert base.jsonable(After()) == before
+    assert base.jsonable(After(b=0.25)) == {**before, "b": 0.25}
+    assert base.jsonable(After(c=(1, 3))) == {**before, "c": [1, 3]}
+    assert key_digest(base.jsonable(After(b=0.25))) != key_digest(before)
