@@ -10,10 +10,12 @@ renames it into place as its last step, so a crash never leaves a directory that
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import datetime as dt
 import fcntl
 import functools
+import gc
 import hashlib
 import json
 import logging
@@ -286,6 +288,7 @@ class ArtifactTask(SceneParams, luigi.Task):
             ) from e
         started, t0 = dt.datetime.now(dt.UTC), time.time()
         commit = source_commit()  # before the build: the code that runs it, not a later HEAD
+        release_memory()  # the peak is this stage's, not the high-water mark of those before
         peak = PeakMemory()
         log.info(
             "%s[%s] %s: building into %s", self.get_task_family(), self.scene, self.version(), tmp
@@ -354,12 +357,50 @@ def stage_lock(stage_dir: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+@functools.cache
+def _libc():
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc
+        return None
+
+
+def release_memory() -> None:
+    """Hand the memory that earlier work freed back to the system (glibc's `malloc_trim`).
+    The allocator otherwise keeps it: a process that maps scene after scene (RemapScenes,
+    bench.run) would hold the high-water mark of every stage before, and each later stage's
+    peak would count it."""
+    gc.collect()
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
+
+
+def _hwm_mb() -> float | None:
+    """The kernel's high-water mark of this process's resident memory (VmHWM), or None."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
 class PeakMemory:
-    """Peak resident memory of this process while the block runs (sampled every 50 ms)."""
+    """Peak resident memory of this process while the block runs. On Linux it is the
+    kernel's own high-water mark, reset to the current size as the block starts
+    (/proc/self/clear_refs): exact, however brief the peak, and blocks may nest (a reset
+    first hands the mark so far to the blocks open around it). Elsewhere, or where the reset
+    is refused, the resident size sampled every 50 ms."""
+
+    _open: list[PeakMemory] = []  # blocks running now, outermost first
 
     def __init__(self):
         self.peak_mb = 0.0
         self._stop = threading.Event()
+        self._thread = None
 
     @staticmethod
     def rss_mb() -> float:
@@ -371,19 +412,39 @@ class PeakMemory:
 
             return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
+    @classmethod
+    def _reset_mark(cls) -> bool:
+        mark = _hwm_mb()
+        if mark is None:
+            return False
+        for outer in cls._open:
+            outer.peak_mb = max(outer.peak_mb, mark)
+        try:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+        except OSError:
+            return False
+        return True
+
     def _poll(self):
         while not self._stop.wait(0.05):
             self.peak_mb = max(self.peak_mb, self.rss_mb())
 
     def __enter__(self):
         self.peak_mb = self.rss_mb()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
+        if not self._reset_mark():
+            self._thread = threading.Thread(target=self._poll, daemon=True)
+            self._thread.start()
+        PeakMemory._open.append(self)
         return self
 
     def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
+        PeakMemory._open.remove(self)
+        if self._thread is None:
+            self.peak_mb = max(self.peak_mb, _hwm_mb() or 0.0)
+        else:
+            self._stop.set()
+            self._thread.join()
         self.peak_mb = float(max(self.peak_mb, self.rss_mb()))
 
 

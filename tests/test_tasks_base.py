@@ -444,3 +444,38 @@ def test_an_option_enters_the_key_only_when_set():
     assert base.jsonable(After(b=0.25)) == {**before, "b": 0.25}
     assert base.jsonable(After(c=(1, 3))) == {**before, "c": [1, 3]}
     assert key_digest(base.jsonable(After(b=0.25))) != key_digest(before)
+
+
+@pytest.mark.skipif(base._libc() is None, reason="malloc_trim needs glibc")
+def test_memory_freed_by_earlier_work_goes_back_before_a_stage():
+    """glibc keeps freed heap memory below a live block; `release_memory`, which runs
+    before each stage, returns it, so a stage's peak is not an earlier stage's residue."""
+    rss = base.PeakMemory.rss_mb
+    before = rss()
+    blocks = [bytearray(64 * 1024) for _ in range(3000)]  # ~190 MB from the heap
+    keep = blocks[-1]  # a live block above the freed ones: free() cannot shrink the heap
+    del blocks
+    held = rss()
+    base.release_memory()
+    after = rss()
+    assert held - before > 150  # what the allocator kept
+    assert after - before < 40  # handed back
+    assert len(keep) == 64 * 1024
+
+
+def test_peak_memory_counts_a_brief_peak_and_nests():
+    """A 200 MB block held for no time at all counts in the peak of the block around it and
+    of the block around that, not in a block that starts after it is freed."""
+    import numpy as np
+
+    with base.PeakMemory() as outer:
+        start = base.PeakMemory.rss_mb()
+        with base.PeakMemory() as first:
+            spike = np.ones(200 * 2**20 // 8)
+            del spike
+        with base.PeakMemory() as second:
+            small = np.ones(2**20 // 8)
+            del small
+    assert first.peak_mb - start > 190
+    assert outer.peak_mb - start > 190
+    assert second.peak_mb - start < 50
