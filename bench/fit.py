@@ -269,7 +269,7 @@ def run_scene(
                     "query_recall_2pct_2deg": queries["recall_2pct_2deg"],
                     "query_recall_5pct_5deg": queries["recall_5pct_5deg"],
                     "crr_s_per_query": queries["s_per_query"],
-                    "train_s": None if overrides is None else round(train_s, 1),
+                    "train_s": None if overrides is None else round(train_s, 3),
                     "train_peak_rss_mb": None if overrides is None else round(peak.peak_mb),
                     "nearest_rot_deg": nearest["rot_deg"],
                     "nearest_trans_rel": nearest["trans_rel"],
