@@ -18,8 +18,10 @@ from .nerf import FitNerf
 
 def index_config(preset: str) -> dict:
     """The preset's RefineConfig fields that the anchor index depends on."""
-    cfg = jsonable(presets.resolve(preset, "refine", refine.RefineConfig))
-    return {k: cfg[k] for k in anchors.INDEX_FIELDS if k in cfg}  # options at defaults: out
+    cfg = presets.resolve(preset, "refine", refine.RefineConfig)
+    keyed = jsonable(cfg)  # less the options left at their defaults, which key nothing
+    # a name that is no field of RefineConfig still fails here (KeyError)
+    return {k: keyed[k] for k in anchors.INDEX_FIELDS if k in keyed or not hasattr(cfg, k)}
 
 
 class BuildAnchorIndex(ArtifactTask):
