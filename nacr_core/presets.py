@@ -52,8 +52,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         # 45 deg): new orientations from real pixels (Turned views); each stage ends with a
         # quarter of unturned steps (Turns off for the last quarter)
         # at 128 px and 512 patches a step, 4400 steps take the time that 2500 took at 192 px
-        # and 1024 patches, and fit 1.7-3.6x closer (Regressor at 128 px); those patches drawn
-        # from 8 real and 4 rendered images a step rather than 4 and 2 (Images a step)
+        # and 1024 patches, and fit 1.7-3.6x closer (Regressor at 128 px); drawn from 12 images
+        # a step, their gradient is less correlated than from 6, and the queries' translation
+        # comes 1.7x closer on fox and temple_ring (Images a step)
         "stage1": {
             "steps": 4400,
             "lr": 5e-4,
