@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +19,10 @@ from .nerf import FitNerf
 
 def index_config(preset: str) -> dict:
     """The preset's RefineConfig fields that the anchor index depends on."""
-    cfg = presets.resolve(preset, "refine", refine.RefineConfig)
-    keyed = jsonable(cfg)  # less the options left at their defaults, which key nothing
-    # a name that is no field of RefineConfig still fails here (KeyError)
-    return {k: keyed[k] for k in anchors.INDEX_FIELDS if k in keyed or not hasattr(cfg, k)}
+    keyed = jsonable(presets.resolve(preset, "refine", refine.RefineConfig))
+    fields = {f.name for f in dataclasses.fields(refine.RefineConfig)}
+    # options left at their defaults key nothing; a name that is no field fails (KeyError)
+    return {k: keyed[k] for k in anchors.INDEX_FIELDS if k in keyed or k not in fields}
 
 
 class BuildAnchorIndex(ArtifactTask):
