@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from . import checkpoint as ckpt
 from . import geometry as geo
-from . import work
+from . import presets, work
 from .imagestack import ImageStack
 from .regressor import RayRegressor, RegressorConfig, image_tensor
 
@@ -50,6 +50,14 @@ class TrainConfig:
     """Patches drawn (shuffled across the step's images) for the losses."""
     alpha: float = 0.1
     """Confidence regulariser in L_RC."""
+    rc_beta: float = presets.option(0.0)
+    """beta-NLL exponent of L_RC (Seitzer et al. 2022): each ray's term is weighted by its
+    confidence to the power -rc_beta, gradient stopped. At 0 (the paper's L_RC) a ray's
+    gradient grows with its confidence, which settles at alpha / error^2, so well-fitted rays
+    pull hardest and badly predicted ones hardly at all; at 1 every ray's direction and moment
+    get the plain squared error's gradient. The confidences settle where they did. Not the
+    `cpu` preset's: it kept temple_ring's Stage 1 off its plateau and fitted the rays less
+    closely (docs/EXPERIMENTS.md, Confidence-weighted ray loss)."""
     beta: float = 1.0
     """Weight of L_RC."""
     gamma: float = 0.2
@@ -104,11 +112,15 @@ def gt_rays(model: RayRegressor, K_B33, R_B33, c_B3, uv_N2):
     return d, m
 
 
-def ray_confidence_loss(d, m, cd, cm, d_gt, m_gt, alpha):
-    """L_RC = c_d ||d_gt - d||^2 + c_m ||m_gt - m||^2 - alpha log(c_d c_m), mean over rays."""
-    return (
-        cd * ((d_gt - d) ** 2).sum(-1) + cm * ((m_gt - m) ** 2).sum(-1) - alpha * torch.log(cd * cm)
-    ).mean()
+def ray_confidence_loss(d, m, cd, cm, d_gt, m_gt, alpha, beta: float = 0.0):
+    """L_RC = w_d (c_d ||d_gt - d||^2 - alpha log c_d) + w_m (c_m ||m_gt - m||^2 - alpha log
+    c_m), mean over rays, with w = c^-beta, gradient stopped (beta 0: w = 1)."""
+    term_d = cd * ((d_gt - d) ** 2).sum(-1) - alpha * torch.log(cd)
+    term_m = cm * ((m_gt - m) ** 2).sum(-1) - alpha * torch.log(cm)
+    if beta:
+        term_d = term_d * cd.detach() ** -beta
+        term_m = term_m * cm.detach() ** -beta
+    return (term_d + term_m).mean()
 
 
 def patch_subrays(model, d_P3, m_P3, R_P33, c_P3, K_P33, s: int, patch: int):
@@ -277,7 +289,9 @@ def objective(model, batch: Batch, config: TrainConfig, step: int, rng, nerf, mi
     )
     b_idx, n_idx = pick // N, pick % N
     d, m, cd, cm = model.decode(x.reshape(B * N, C)[pick])
-    l_rc = ray_confidence_loss(d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha)
+    l_rc = ray_confidence_loss(
+        d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha, config.rc_beta
+    )
     loss = config.beta * l_rc
     terms = {"loss_rc": float(l_rc.detach())}
     if config.gamma > 0 and mixed:

@@ -44,6 +44,34 @@ def test_ray_confidence_loss_matches_hand_computation():
     )
 
 
+@pytest.mark.parametrize("beta", [0.5, 1.0])
+def test_beta_nll_weights_each_ray_by_its_confidence(beta):
+    """beta-NLL: a ray's gradient is the paper's L_RC's times c^-beta, so at beta 1 the
+    direction and moment get the plain squared error's gradient whatever the confidence, and
+    the confidence's own optimum (c = alpha / error) is where it was."""
+    rng = np.random.default_rng(0)
+    d0, m0, dg, mg = (torch.tensor(rng.normal(size=(5, 3))) for _ in range(4))
+    c0 = torch.tensor(rng.uniform(1, 50, size=(2, 5)))
+
+    def grads(b):
+        d, m, c = (x.clone().requires_grad_() for x in (d0, m0, c0))
+        training.ray_confidence_loss(d, m, c[0], c[1], dg, mg, 0.1, b).backward()
+        return d.grad, m.grad, c.grad
+
+    (gd0, gm0, gc0), (gd, gm, gc) = grads(0.0), grads(beta)
+    w = c0**-beta
+    torch.testing.assert_close(gd, gd0 * w[0, :, None])
+    torch.testing.assert_close(gm, gm0 * w[1, :, None])
+    torch.testing.assert_close(gc, gc0 * w)
+    if beta == 1.0:
+        torch.testing.assert_close(gd, 2 * (d0 - dg) / 5)
+    # at c = alpha / error the confidence's gradient vanishes at any beta
+    e_d = ((d0 - dg) ** 2).sum(-1)
+    c = (0.1 / e_d).requires_grad_()
+    training.ray_confidence_loss(d0, m0, c, torch.ones(5), dg, mg, 0.1, beta).backward()
+    torch.testing.assert_close(c.grad, torch.zeros(5, dtype=c.dtype))
+
+
 @pytest.mark.parametrize("turn", [0.0, 0.25])
 def test_training_cuts_the_ray_loss(tmp_path, turn):
     real = tiny_scene(tmp_path)
