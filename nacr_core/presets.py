@@ -54,10 +54,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         # at 128 px and 512 patches a step, 4400 steps take the time that 2500 took at 192 px
         # and 1024 patches, and fit 1.7-3.6x closer (Regressor at 128 px); drawn from 12 images
         # a step, their gradient is less correlated than from 6, and the queries' translation
-        # comes 1.7x closer on fox and temple_ring (Images a step)
+        # comes 1.7x closer on fox and temple_ring (Images a step); at twice the learning
+        # rate fox's queries come within 1 deg at every seed (Stage 1 learning rate)
         "stage1": {
             "steps": 4400,
-            "lr": 5e-4,
+            "lr": 1e-3,
             "patches_per_step": 512,
             "real_per_step": 8,
             "synthetic_per_step": 4,

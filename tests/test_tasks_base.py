@@ -368,7 +368,7 @@ PRESET_SETTINGS = {
         "RenderViews": "9b9f8f048adf",
         "FilterViews": "11bddc8522aa",
         "SelectReferenceViews": "882142865a54",
-        "TrainStage1": "2cd35f731c55",
+        "TrainStage1": "852ed091504b",
         "TrainStage2": "276db5d41487",
         "LocalizeQueries": "d4fd7f75139b",
         "RefinePoses": "4632d5ec1c4c",
