@@ -48,7 +48,7 @@ def test_ray_confidence_loss_matches_hand_computation():
 def test_beta_nll_weights_each_ray_by_its_confidence(beta):
     """beta-NLL: a ray's gradient is the paper's L_RC's times c^-beta, so at beta 1 the
     direction and moment get the plain squared error's gradient whatever the confidence, and
-    the confidence's own optimum (c = alpha / error) is where it was."""
+    the confidence's own optimum (c = alpha / squared error) is where it was."""
     rng = np.random.default_rng(0)
     d0, m0, dg, mg = (torch.tensor(rng.normal(size=(5, 3))) for _ in range(4))
     c0 = torch.tensor(rng.uniform(1, 50, size=(2, 5)))
