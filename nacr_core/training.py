@@ -115,12 +115,12 @@ def gt_rays(model: RayRegressor, K_B33, R_B33, c_B3, uv_N2):
 def ray_confidence_loss(d, m, cd, cm, d_gt, m_gt, alpha, beta: float = 0.0):
     """L_RC = w_d (c_d ||d_gt - d||^2 - alpha log c_d) + w_m (c_m ||m_gt - m||^2 - alpha log
     c_m), mean over rays, with w = c^-beta, gradient stopped (beta 0: w = 1)."""
-    term_d = cd * ((d_gt - d) ** 2).sum(-1) - alpha * torch.log(cd)
-    term_m = cm * ((m_gt - m) ** 2).sum(-1) - alpha * torch.log(cm)
-    if beta:
-        term_d = term_d * cd.detach() ** -beta
-        term_m = term_m * cm.detach() ** -beta
-    return (term_d + term_m).mean()
+
+    def term(x, x_gt, c):
+        t = c * ((x_gt - x) ** 2).sum(-1) - alpha * torch.log(c)
+        return t * c.detach() ** -beta if beta else t
+
+    return (term(d, d_gt, cd) + term(m, m_gt, cm)).mean()
 
 
 def patch_subrays(model, d_P3, m_P3, R_P33, c_P3, K_P33, s: int, patch: int):

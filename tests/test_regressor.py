@@ -65,7 +65,7 @@ def test_beta_nll_weights_each_ray_by_its_confidence(beta):
     torch.testing.assert_close(gc, gc0 * w)
     if beta == 1.0:
         torch.testing.assert_close(gd, 2 * (d0 - dg) / 5)
-    # at c = alpha / error the confidence's gradient vanishes at any beta
+    # at c = alpha / squared error the confidence's gradient vanishes at any beta
     e_d = ((d0 - dg) ** 2).sum(-1)
     c = (0.1 / e_d).requires_grad_()
     training.ray_confidence_loss(d0, m0, c, torch.ones(5), dg, mg, 0.1, beta).backward()
