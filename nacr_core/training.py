@@ -58,6 +58,10 @@ class TrainConfig:
     get the plain squared error's gradient. The confidences settle where they did. Not the
     `cpu` preset's: it kept temple_ring's Stage 1 off its plateau and fitted the rays less
     closely (docs/EXPERIMENTS.md, Confidence-weighted ray loss)."""
+    rc_beta_until: float = presets.option(1.0)
+    """Fraction of the stage after which L_RC is the paper's again (rc_beta applies before):
+    the flattened weighting for the start, where a badly fitted view needs its pull, and
+    the paper's for the end, whose confident rays fit the translation closely."""
     beta: float = 1.0
     """Weight of L_RC."""
     gamma: float = 0.2
@@ -289,8 +293,9 @@ def objective(model, batch: Batch, config: TrainConfig, step: int, rng, nerf, mi
     )
     b_idx, n_idx = pick // N, pick % N
     d, m, cd, cm = model.decode(x.reshape(B * N, C)[pick])
+    rc_beta = config.rc_beta if step <= config.rc_beta_until * config.steps else 0.0
     l_rc = ray_confidence_loss(
-        d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha, config.rc_beta
+        d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha, rc_beta
     )
     loss = config.beta * l_rc
     terms = {"loss_rc": float(l_rc.detach())}

@@ -115,6 +115,28 @@ def test_turns_stop_after_turn_until(tmp_path):
     assert half[0] == full[0] and half[1] != full[1] and half[2] != full[2]
 
 
+def test_beta_nll_stops_after_rc_beta_until(tmp_path):
+    # rc_beta_until 0: every step takes the paper's L_RC, so training is step for step that
+    # of rc_beta 0; until half the stage, the first half's steps are those of rc_beta to the
+    # end and the second half's are not
+    real = tiny_scene(tmp_path, n=4)
+    cfg = training.TrainConfig(
+        steps=6, real_per_step=2, synthetic_per_step=0, patches_per_step=64, log_every=2
+    )
+
+    def log(**kw):
+        model = training.make_model(real, np.array([0, 1]), TINY, "cpu")
+        rows = training.train(model, real, None, dataclasses.replace(cfg, **kw), seed=0)
+        return [r["value"] for r in rows if r["metric"] == "loss"]
+
+    plain = log()
+    assert log(rc_beta=1.0, rc_beta_until=0.0) == plain
+    full = log(rc_beta=1.0)
+    assert full != plain
+    half = log(rc_beta=1.0, rc_beta_until=0.5)
+    assert half[0] == full[0] and half[1] != full[1] and half[2] != full[2]
+
+
 def test_gt_rays_are_plucker_rays_of_the_camera(tmp_path):
     real = tiny_scene(tmp_path, n=2)
     model = training.make_model(real, np.array([0]), TINY, "cpu")
