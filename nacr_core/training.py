@@ -40,6 +40,9 @@ class TrainConfig:
     """Optimisation steps of this stage."""
     lr: float = 5e-4
     """AdamW learning rate (cosine-decayed to 1% over the stage)."""
+    warmup: float = presets.option(0.0)
+    """Fraction of the stage over which the rate rises linearly to `lr` from a thousandth of
+    it, before its cosine decay over the rest (0: decay from the first step)."""
     weight_decay: float = 0.01
     """AdamW weight decay."""
     real_per_step: int = 4
@@ -328,6 +331,18 @@ def objective(model, batch: Batch, config: TrainConfig, step: int, rng, nerf, mi
     return loss, terms
 
 
+def schedule(opt, config: TrainConfig):
+    """The stage's learning-rate schedule: `config.warmup` of the steps rising linearly, then
+    a cosine decay to 1% of `config.lr` at the last step."""
+    sched = torch.optim.lr_scheduler
+    warm = round(config.warmup * config.steps)
+    decay = sched.CosineAnnealingLR(opt, config.steps - warm, eta_min=config.lr / 100)
+    if not warm:
+        return decay
+    rise = sched.LinearLR(opt, start_factor=1e-3, total_iters=warm)
+    return sched.SequentialLR(opt, [rise, decay], milestones=[warm])
+
+
 def train(
     model: RayRegressor,
     real: TrainingImages,
@@ -358,7 +373,7 @@ def train(
             p.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=config.lr / 100)
+    sched = schedule(opt, config)
     sets = [(real, config.real_per_step, 1.0)]
     if synthetic is not None and len(synthetic.images) and config.synthetic_per_step:
         sets.append((synthetic, config.synthetic_per_step, 0.0))

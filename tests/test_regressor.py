@@ -137,6 +137,23 @@ def test_beta_nll_stops_after_rc_beta_until(tmp_path):
     assert half[0] == full[0] and half[1] != full[1] and half[2] != full[2]
 
 
+@pytest.mark.parametrize("warmup", [0.0, 0.25])
+def test_learning_rate_rises_over_the_warmup_then_decays_by_a_cosine(warmup):
+    cfg = training.TrainConfig(steps=40, lr=1e-3, warmup=warmup)
+    opt = torch.optim.AdamW([torch.zeros(1, requires_grad=True)], lr=cfg.lr)
+    sched = training.schedule(opt, cfg)
+    lrs = []
+    for _ in range(cfg.steps + 1):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    w = round(warmup * cfg.steps)
+    rise = [cfg.lr * (1e-3 + (1 - 1e-3) * k / w) for k in range(w)]
+    k = np.arange(cfg.steps - w + 1)
+    decay = cfg.lr / 100 + (cfg.lr - cfg.lr / 100) * (1 + np.cos(np.pi * k / (cfg.steps - w))) / 2
+    np.testing.assert_allclose(lrs, rise + list(decay), rtol=1e-9, atol=1e-12)
+
+
 def test_gt_rays_are_plucker_rays_of_the_camera(tmp_path):
     real = tiny_scene(tmp_path, n=2)
     model = training.make_model(real, np.array([0]), TINY, "cpu")
