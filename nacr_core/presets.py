@@ -55,10 +55,13 @@ PRESETS: dict[str, dict[str, dict]] = {
         # and 1024 patches, and fit 1.7-3.6x closer (Regressor at 128 px); drawn from 12 images
         # a step, their gradient is less correlated than from 6, and the queries' translation
         # comes 1.7x closer on fox and temple_ring (Images a step); at twice the learning
-        # rate fox's queries come within 1 deg at every seed (Stage 1 learning rate)
+        # rate fox's queries come within 1 deg at every seed (Stage 1 learning rate); a rate
+        # that rises over the first 5% of the steps keeps temple_ring off the plateau that
+        # some seeds stayed on (Stage 1 warmup)
         "stage1": {
             "steps": 4400,
             "lr": 1e-3,
+            "warmup": 0.05,
             "patches_per_step": 512,
             "real_per_step": 8,
             "synthetic_per_step": 4,

@@ -359,7 +359,7 @@ def test_progress_lines_give_the_time_left_at_the_rate_so_far(monkeypatch):
 
 
 # sha256 of each stage's `settings_key` under each preset on a device without native
-# bfloat16; `cpu`: those of the maps of the README's results table (commit 1edc280)
+# bfloat16; `cpu`: those of the maps of the README's results table
 PRESET_SETTINGS = {
     "cpu": {
         "IngestScene": "3c6cf68468af",
@@ -368,7 +368,7 @@ PRESET_SETTINGS = {
         "RenderViews": "9b9f8f048adf",
         "FilterViews": "11bddc8522aa",
         "SelectReferenceViews": "882142865a54",
-        "TrainStage1": "852ed091504b",
+        "TrainStage1": "5e68fb4b5f9a",
         "TrainStage2": "276db5d41487",
         "LocalizeQueries": "d4fd7f75139b",
         "RefinePoses": "4632d5ec1c4c",
