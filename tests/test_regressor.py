@@ -92,33 +92,15 @@ def test_training_cuts_the_ray_loss(tmp_path, turn):
     assert training.centre_rays_error(model, real) < err[0] / 2
 
 
-def test_turns_stop_after_turn_until(tmp_path):
-    # turn_until 0: no step is turned, so training is step for step the unturned one; the
-    # same turns to the end of the stage train otherwise
-    real = tiny_scene(tmp_path, n=4)
-    cfg = training.TrainConfig(
-        steps=6, real_per_step=2, synthetic_per_step=0, patches_per_step=64, log_every=2
-    )
-
-    def log(**kw):
-        model = training.make_model(real, np.array([0, 1]), TINY, "cpu")
-        rows = training.train(model, real, None, dataclasses.replace(cfg, **kw), seed=0)
-        return [r["value"] for r in rows if r["metric"] == "loss"]
-
-    plain = log(turn=0.0)
-    assert log(turn=0.25, turn_until=0.0) == plain
-    full = log(turn=0.25)
-    assert full != plain
-    # until half the stage: steps 1-3 turned as in `full` (the first logged mean is over
-    # steps 1-2, the same), steps 4-6 not (the later means differ)
-    half = log(turn=0.25, turn_until=0.5)
-    assert half[0] == full[0] and half[1] != full[1] and half[2] != full[2]
-
-
-def test_beta_nll_stops_after_rc_beta_until(tmp_path):
-    # rc_beta_until 0: every step takes the paper's L_RC, so training is step for step that
-    # of rc_beta 0; until half the stage, the first half's steps are those of rc_beta to the
-    # end and the second half's are not
+@pytest.mark.parametrize(
+    "setting, until", [({"turn": 0.25}, "turn_until"), ({"rc_beta": 1.0}, "rc_beta_until")]
+)
+def test_a_setting_stops_after_its_fraction_of_the_stage(tmp_path, setting, until):
+    """Turned views and beta-NLL apply to the steps up to their `*_until` fraction. At 0 no
+    step takes the setting, so training is step for step the one without it, while the
+    setting to the end of the stage trains otherwise. Until half the stage, steps 1-3 are
+    those of the setting to the end (the first logged mean is over steps 1-2, the same) and
+    steps 4-6 are not (the later means differ)."""
     real = tiny_scene(tmp_path, n=4)
     cfg = training.TrainConfig(
         steps=6, real_per_step=2, synthetic_per_step=0, patches_per_step=64, log_every=2
@@ -130,10 +112,10 @@ def test_beta_nll_stops_after_rc_beta_until(tmp_path):
         return [r["value"] for r in rows if r["metric"] == "loss"]
 
     plain = log()
-    assert log(rc_beta=1.0, rc_beta_until=0.0) == plain
-    full = log(rc_beta=1.0)
+    assert log(**setting, **{until: 0.0}) == plain
+    full = log(**setting)
     assert full != plain
-    half = log(rc_beta=1.0, rc_beta_until=0.5)
+    half = log(**setting, **{until: 0.5})
     assert half[0] == full[0] and half[1] != full[1] and half[2] != full[2]
 
 
