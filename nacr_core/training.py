@@ -39,7 +39,7 @@ class TrainConfig:
     steps: int = 1500
     """Optimisation steps of this stage."""
     lr: float = 5e-4
-    """AdamW learning rate (cosine-decayed to 1% over the stage)."""
+    """AdamW learning rate (after `warmup`, cosine-decayed to 1% at the stage's end)."""
     warmup: float = presets.option(0.0)
     """Fraction of the stage over which the rate rises linearly to `lr` from a thousandth of
     it, before its cosine decay over the rest (0: decay from the first step)."""

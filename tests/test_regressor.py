@@ -121,11 +121,22 @@ def test_a_setting_stops_after_its_fraction_of_the_stage(tmp_path, setting, unti
 
 @pytest.mark.parametrize("warmup", [0.0, 0.25])
 def test_learning_rate_rises_over_the_warmup_then_decays_by_a_cosine(warmup):
+    """The rates against the closed form, through a resume from a saved state half-way, as a
+    killed stage resumes from its checkpoint."""
     cfg = training.TrainConfig(steps=40, lr=1e-3, warmup=warmup)
-    opt = torch.optim.AdamW([torch.zeros(1, requires_grad=True)], lr=cfg.lr)
-    sched = training.schedule(opt, cfg)
+
+    def fresh():
+        opt = torch.optim.AdamW([torch.zeros(1, requires_grad=True)], lr=cfg.lr)
+        return opt, training.schedule(opt, cfg)
+
+    opt, sched = fresh()
     lrs = []
-    for _ in range(cfg.steps + 1):
+    for step in range(cfg.steps + 1):
+        if step == 20:
+            saved = opt.state_dict(), sched.state_dict()
+            opt, sched = fresh()
+            opt.load_state_dict(saved[0])
+            sched.load_state_dict(saved[1])
         lrs.append(opt.param_groups[0]["lr"])
         opt.step()
         sched.step()
