@@ -336,6 +336,11 @@ def schedule(opt, config: TrainConfig):
     a cosine decay to 1% of `config.lr` at the last step."""
     sched = torch.optim.lr_scheduler
     warm = round(config.warmup * config.steps)
+    if not 0 <= warm < config.steps:
+        raise ValueError(
+            f"TrainConfig.warmup {config.warmup} of {config.steps} steps leaves no step for "
+            "the decay: it must be at least 0 and below 1"
+        )
     decay = sched.CosineAnnealingLR(opt, config.steps - warm, eta_min=config.lr / 100)
     if not warm:
         return decay

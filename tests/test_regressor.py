@@ -147,6 +147,14 @@ def test_learning_rate_rises_over_the_warmup_then_decays_by_a_cosine(warmup):
     np.testing.assert_allclose(lrs, rise + list(decay), rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("warmup", [-0.1, 1.0])
+def test_a_warmup_outside_the_stage_is_refused(warmup):
+    cfg = training.TrainConfig(steps=40, warmup=warmup)
+    opt = torch.optim.AdamW([torch.zeros(1, requires_grad=True)], lr=cfg.lr)
+    with pytest.raises(ValueError, match="TrainConfig.warmup"):
+        training.schedule(opt, cfg)
+
+
 def test_gt_rays_are_plucker_rays_of_the_camera(tmp_path):
     real = tiny_scene(tmp_path, n=2)
     model = training.make_model(real, np.array([0]), TINY, "cpu")
