@@ -65,6 +65,11 @@ class TrainConfig:
     """Fraction of the stage after which L_RC is the paper's again (rc_beta applies before):
     the flattened weighting for the start, where a badly fitted view needs its pull, and
     the paper's for the end, whose confident rays fit the translation closely."""
+    moment_weight: float = presets.option(1.0)
+    """Weight of L_RC's moment term against its direction term. With learned confidences
+    (c = alpha / squared error at their optimum) a constant weight on one term leaves the
+    confidences where they were and scales that term's pull on the prediction: above 1 the
+    moments, which place the camera centre, are fitted ahead of the directions."""
     beta: float = 1.0
     """Weight of L_RC."""
     gamma: float = 0.2
@@ -119,15 +124,18 @@ def gt_rays(model: RayRegressor, K_B33, R_B33, c_B3, uv_N2):
     return d, m
 
 
-def ray_confidence_loss(d, m, cd, cm, d_gt, m_gt, alpha, beta: float = 0.0):
-    """L_RC = w_d (c_d ||d_gt - d||^2 - alpha log c_d) + w_m (c_m ||m_gt - m||^2 - alpha log
-    c_m), mean over rays, with w = c^-beta, gradient stopped (beta 0: w = 1)."""
+def ray_confidence_loss(
+    d, m, cd, cm, d_gt, m_gt, alpha, beta: float = 0.0, moment_weight: float = 1.0
+):
+    """L_RC = w_d (c_d ||d_gt - d||^2 - alpha log c_d) + k w_m (c_m ||m_gt - m||^2 - alpha
+    log c_m), mean over rays, with w = c^-beta, gradient stopped (beta 0: w = 1), and k the
+    moment term's weight."""
 
     def term(x, x_gt, c):
         t = c * ((x_gt - x) ** 2).sum(-1) - alpha * torch.log(c)
         return t * c.detach() ** -beta if beta else t
 
-    return (term(d, d_gt, cd) + term(m, m_gt, cm)).mean()
+    return (term(d, d_gt, cd) + moment_weight * term(m, m_gt, cm)).mean()
 
 
 def patch_subrays(model, d_P3, m_P3, R_P33, c_P3, K_P33, s: int, patch: int):
@@ -298,7 +306,15 @@ def objective(model, batch: Batch, config: TrainConfig, step: int, rng, nerf, mi
     d, m, cd, cm = model.decode(x.reshape(B * N, C)[pick])
     rc_beta = config.rc_beta if step <= config.rc_beta_until * config.steps else 0.0
     l_rc = ray_confidence_loss(
-        d, m, cd, cm, d_gt[b_idx, n_idx], m_gt[b_idx, n_idx], config.alpha, rc_beta
+        d,
+        m,
+        cd,
+        cm,
+        d_gt[b_idx, n_idx],
+        m_gt[b_idx, n_idx],
+        config.alpha,
+        rc_beta,
+        config.moment_weight,
     )
     loss = config.beta * l_rc
     terms = {"loss_rc": float(l_rc.detach())}

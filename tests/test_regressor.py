@@ -72,6 +72,29 @@ def test_beta_nll_weights_each_ray_by_its_confidence(beta):
     torch.testing.assert_close(c.grad, torch.zeros(5, dtype=c.dtype))
 
 
+def test_moment_weight_scales_the_moments_pull_alone():
+    """A weight k on L_RC's moment term: the moments' gradient is k times the paper's L_RC's,
+    the directions' is unchanged, and the moment confidence's optimum stays at alpha / its
+    squared error, where its gradient vanishes."""
+    rng = np.random.default_rng(1)
+    d0, m0, dg, mg = (torch.tensor(rng.normal(size=(5, 3))) for _ in range(4))
+    e_m = ((m0 - mg) ** 2).sum(-1)
+    c0 = torch.stack([torch.tensor(rng.uniform(1, 50, size=5)), 0.1 / e_m])
+
+    def grads(k):
+        d, m, c = (x.clone().requires_grad_() for x in (d0, m0, c0))
+        training.ray_confidence_loss(d, m, c[0], c[1], dg, mg, 0.1, moment_weight=k).backward()
+        return d.grad, m.grad, c.grad
+
+    (gd1, gm1, gc1), (gd, gm, gc) = grads(1.0), grads(3.0)
+    torch.testing.assert_close(gd, gd1)
+    # d/dm of c_m ||m - m_gt||^2 / 5 rays, times k
+    torch.testing.assert_close(gm, 3.0 * 2 * c0[1, :, None] * (m0 - mg) / 5)
+    torch.testing.assert_close(gm, 3.0 * gm1)
+    torch.testing.assert_close(gc[0], gc1[0])
+    torch.testing.assert_close(gc[1], torch.zeros(5, dtype=gc.dtype))
+
+
 @pytest.mark.parametrize("turn", [0.0, 0.25])
 def test_training_cuts_the_ray_loss(tmp_path, turn):
     real = tiny_scene(tmp_path)
