@@ -12,6 +12,7 @@ poses moved and turned by known amounts, and how much of the move and turn it fo
                         [--train '{"steps": 5000}' ...] [--seed 0 ...]
                         [--regressor '{"backbone": "xfeat"}' ...]
                         [--probe '{"move": 0.2, "turn": 0}' ...] [--images nerf]
+                        [--solver '{"joint_iterations": 0}' ...]
 
 With no --train: the map's regressor of --stage (under <out>, built where absent).
 Each --train variant (TrainConfig fields over the preset's stage1) trains Stage 1 alone from
@@ -23,6 +24,8 @@ variant) and a table. `--images nerf` (with --train): the variants train and loc
 NeRF's copies of the images (384 px at `cpu`) instead of the working ones, with the kept novel
 views rendered again at that size (`at_nerf_resolution`); give the regressor the patch that
 keeps its token grid, e.g. `--regressor '{"backbone": "xfeat", "patch": 24}'` at 3x.
+`--solver`: each regressor's CRR again with those RansacConfig fields over the preset's (a
+row each, `{}` the preset's solver), so that solvers compare on the same rays.
 """
 
 from __future__ import annotations
@@ -184,6 +187,7 @@ def run_scene(
     probes=(),
     regressors=({},),
     images="working",
+    solvers=({},),
 ):
     import pipeline
 
@@ -247,35 +251,37 @@ def run_scene(
                 label = f"stage1 {json.dumps({**reg, **overrides}, sort_keys=True)} seed {seed}"
                 dir_err = [r["value"] for r in log if r["metric"] == "dir_err_deg"][-1]
             train_s = time.time() - t0
-            mapping = crr_summary(model, fs, spread, scale, cfg, lambda _, i: spread_views[i])
             patch_err = training.centre_rays_error(model, evaluated)
-            queries = crr_summary(model, fs, test, scale, cfg, view)
-            rows.append(
-                {
-                    "bench": "fit",
-                    "scene": scene,
-                    "variant": label,
-                    "seconds": round(time.time() - t0, 1),
-                    "final_dir_err_deg": dir_err,
-                    "mapping_frames": len(spread),
-                    "mapping_patch_dir_err_deg": patch_err,
-                    "mapping_rot_deg": mapping["rot_deg"],
-                    "mapping_trans_rel": mapping["trans_rel"],
-                    "mapping_trans_along_rel": mapping["trans_along_rel"],
-                    "queries": len(test),
-                    "query_rot_deg": queries["rot_deg"],
-                    "query_trans_rel": queries["trans_rel"],
-                    "query_trans_along_rel": queries["trans_along_rel"],
-                    "query_recall_2pct_2deg": queries["recall_2pct_2deg"],
-                    "query_recall_5pct_5deg": queries["recall_5pct_5deg"],
-                    "crr_s_per_query": queries["s_per_query"],
-                    "train_s": None if overrides is None else round(train_s, 3),
-                    "train_peak_rss_mb": None if overrides is None else round(peak.peak_mb),
-                    "nearest_rot_deg": nearest["rot_deg"],
-                    "nearest_trans_rel": nearest["trans_rel"],
-                }
-            )
-            print(json.dumps(rows[-1]), flush=True)
+            for solver in solvers:
+                crr = dataclasses.replace(cfg, ransac=dataclasses.replace(cfg.ransac, **solver))
+                mapping = crr_summary(model, fs, spread, scale, crr, lambda _, i: spread_views[i])
+                queries = crr_summary(model, fs, test, scale, crr, view)
+                rows.append(
+                    {
+                        "bench": "fit",
+                        "scene": scene,
+                        "variant": label + (f" solver {json.dumps(solver)}" if solver else ""),
+                        "seconds": round(time.time() - t0, 1),
+                        "final_dir_err_deg": dir_err,
+                        "mapping_frames": len(spread),
+                        "mapping_patch_dir_err_deg": patch_err,
+                        "mapping_rot_deg": mapping["rot_deg"],
+                        "mapping_trans_rel": mapping["trans_rel"],
+                        "mapping_trans_along_rel": mapping["trans_along_rel"],
+                        "queries": len(test),
+                        "query_rot_deg": queries["rot_deg"],
+                        "query_trans_rel": queries["trans_rel"],
+                        "query_trans_along_rel": queries["trans_along_rel"],
+                        "query_recall_2pct_2deg": queries["recall_2pct_2deg"],
+                        "query_recall_5pct_5deg": queries["recall_5pct_5deg"],
+                        "crr_s_per_query": queries["s_per_query"],
+                        "train_s": None if overrides is None else round(train_s, 3),
+                        "train_peak_rss_mb": None if overrides is None else round(peak.peak_mb),
+                        "nearest_rot_deg": nearest["rot_deg"],
+                        "nearest_trans_rel": nearest["trans_rel"],
+                    }
+                )
+                print(json.dumps(rows[-1]), flush=True)
             for p in probes if demo_config else ():
                 pr = probe_summary(
                     model,
@@ -305,6 +311,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--probe", action="append", type=json.loads, default=[], help=probe_help)
     images_help = "the regressor's images: the working ones, or the NeRF's copies (--train only)"
     ap.add_argument("--images", choices=["working", "nerf"], default="working", help=images_help)
+    solver_help = "RansacConfig fields over the preset's, e.g. '{\"joint_iterations\": 0}'"
+    ap.add_argument("--solver", action="append", type=json.loads, default=None, help=solver_help)
     args = ap.parse_args(argv)
     if args.images == "nerf" and (args.train is None or args.probe):
         ap.error("--images nerf trains Stage 1 variants (--train) and takes no --probe")
@@ -321,6 +329,7 @@ def main(argv=None) -> list[dict]:
             args.probe,
             args.regressor or [{}],
             args.images,
+            args.solver or [{}],
         )
     keys = [
         "scene",

@@ -244,6 +244,9 @@ class RansacConfig:
     """Inlier angle between a predicted world direction and R times its camera direction (deg)."""
     refine_iterations: int = 2
     """Re-estimation rounds on the inlier set after the best hypothesis."""
+    joint_iterations: int = 10
+    """Gauss-Newton steps of `refine_pose_on_rays` on the rays that are inliers of both
+    solvers, after them (0: the two RANSACs' pose as it is)."""
 
 
 @dataclass
@@ -304,7 +307,58 @@ def solve_pose(
         if inl_r.sum() >= 2:
             R = rotation_from_directions(cam_dirs_N3[inl_r], d[inl_r], wd[inl_r])
     inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+    both = inl_c & inl_r
+    if config.joint_iterations and both.sum() >= 3:
+        R, c = refine_pose_on_rays(
+            R,
+            c,
+            cam_dirs_N3[both],
+            d[both],
+            m_N3[both],
+            wd[both],
+            wm[both],
+            config.joint_iterations,
+        )
+        inl_c = ray_distance(c[None], d, m_N3)[0] < thr
+        inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
     return PoseFromRays(R, c, inl_c, inl_r)
+
+
+def refine_pose_on_rays(R_33, c_3, cam_N3, d_N3, m_N3, w_d_N, w_m_N, iterations: int):
+    """Gauss-Newton over the camera pose on sum w_d |R u - d|^2 + w_m |c x R u - m|^2: the
+    rays the pose predicts through its camera directions u against the regressed ones. With
+    the confidences as weights this is the pose the rays' likelihood peaks at (L_RC's
+    confidences settle at alpha over the squared error, an inverse variance), and unlike the
+    two RANSACs it places the centre on the pose's own bundle of directions, whose angles are
+    exact, rather than on the regressed ones, whose noise a narrow field of view turns into
+    error along the viewing axis. Rotation steps are left-multiplied rotation vectors; a
+    step that does not lower the cost ends the iterations."""
+
+    def residuals(R, c):
+        v = cam_N3 @ R.T
+        return v, np.concatenate([sd * (v - d_N3), sm * (np.cross(c, v) - m_N3)]).ravel()
+
+    sd, sm = np.sqrt(w_d_N)[:, None], np.sqrt(w_m_N)[:, None]
+    eye = np.eye(3)
+    R, c = R_33, c_3
+    v, r = residuals(R, c)
+    for _ in range(iterations):
+        # d(R u)/d(omega) = -[v]x for R <- exp([omega]x) R, and d(c x v)/dc = -[v]x: the
+        # (N, 3, 3) matrices whose column k is e_k x v
+        neg_vx = np.cross(eye, v[:, None, :]).transpose(0, 2, 1)
+        J = np.concatenate(
+            [
+                np.concatenate([neg_vx, np.zeros_like(neg_vx)], 2) * sd[..., None],
+                np.concatenate([skew(c) @ neg_vx, neg_vx], 2) * sm[..., None],
+            ]
+        ).reshape(-1, 6)
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        R_new, c_new = rotation_from_axis_angle(step[:3]) @ R, c + step[3:]
+        v_new, r_new = residuals(R_new, c_new)
+        if not r_new @ r_new < r @ r:
+            break
+        R, c, v, r = R_new, c_new, v_new, r_new
+    return R, c
 
 
 def _sample_pairs(rng: np.random.Generator, w_N: np.ndarray, H: int) -> np.ndarray:

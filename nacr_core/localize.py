@@ -59,7 +59,14 @@ def localize(
         return Localization(
             uv, d, m, cd, cm, None, None, 0, time.time() - t0, "fewer than 3 finite rays"
         )
-    sol = geo.solve_pose(cam[ok], d[ok], m[ok], cd[ok], cm[ok], scene_scale, config.ransac, rng)
+    # solved in the regressor's normalised frame, where its confidences were learned (the
+    # joint refinement weighs direction against moment residuals by them), then back
+    o, k = model.centre.double().cpu().numpy(), float(model.scale)
+    m_norm = (m - np.cross(o, d)) / k
+    sol = geo.solve_pose(
+        cam[ok], d[ok], m_norm[ok], cd[ok], cm[ok], scene_scale / k, config.ransac, rng
+    )
+    centre = o + k * sol.centre_3
     inl = int(min(sol.centre_inliers_N.sum(), sol.rotation_inliers_N.sum()))
     need = max(config.min_inliers, math.ceil(config.min_inlier_share * ok.sum()))
     if inl < need:
@@ -75,6 +82,4 @@ def localize(
             time.time() - t0,
             f"only {inl} of {ok.sum()} rays are RANSAC inliers (< {need})",
         )
-    return Localization(
-        uv, d, m, cd, cm, sol.R_world_from_cam_33, sol.centre_3, inl, time.time() - t0
-    )
+    return Localization(uv, d, m, cd, cm, sol.R_world_from_cam_33, centre, inl, time.time() - t0)

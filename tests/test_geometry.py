@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -102,6 +104,55 @@ def test_confidence_weighting_picks_the_confident_rays():
     assert geo.translation_error(sol.centre_3, c1) < 1e-6
 
 
+def test_joint_refinement_reaches_the_pose_from_a_perturbed_start():
+    rng = np.random.default_rng(2)
+    R, c = random_pose(rng)
+    K = geo.intrinsics_matrix(150, 150, 48, 36)
+    uv = geo.patch_centres(96, 72, 8)
+    d, m = geo.plucker_rays(uv, K, R, c)
+    w = rng.uniform(0.5, 2, len(d))
+    R0 = geo.rotation_from_axis_angle([0.03, -0.02, 0.01]) @ R  # 2.1 deg off
+    c0 = c + np.array([0.1, -0.05, 0.08])
+    Rr, cr = geo.refine_pose_on_rays(R0, c0, geo.cam_directions(uv, K), d, m, w, w, 10)
+    assert np.abs(Rr - R).max() < 1e-9
+    assert np.abs(cr - c).max() < 1e-9
+
+
+def test_joint_refinement_places_a_narrow_view_closer_along_its_axis():
+    """An 18 deg field of view whose regressed directions are noisier than its moments (each
+    noise independent, the confidences its inverse variances): the two RANSACs intersect the
+    regressed lines, whose direction noise a narrow view turns into centre error along its
+    axis; the joint refinement puts the centre on the pose's own bundle of directions."""
+    rng = np.random.default_rng(0)
+    f = 64 / np.tan(np.deg2rad(9))
+    K = geo.intrinsics_matrix(f, f, 64, 48)
+    uv = geo.patch_centres(128, 96, 8)
+    cam = geo.cam_directions(uv, K)
+    sd, sm = 0.01, 0.002
+    wd, wm = np.full(len(uv), sd**-2), np.full(len(uv), sm**-2)
+    config = geo.RansacConfig(centre_threshold=0.1, angle_threshold_deg=5)
+    errors = {0: [], 10: []}
+    for t in range(20):
+        R, c = geo.rotation_from_quat(rng.normal(size=4)), rng.normal(size=3)
+        c /= np.linalg.norm(c)  # a unit from the origin, as in a normalised ring of cameras
+        d, m = geo.plucker_rays(uv, K, R, c)
+        d = d + rng.normal(scale=sd, size=d.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        m = m + rng.normal(scale=sm, size=m.shape)
+        for n, e in errors.items():
+            cfg = dataclasses.replace(config, joint_iterations=n)
+            sol = geo.solve_pose(cam, d, m, wd, wm, 1.0, cfg, np.random.default_rng(t))
+            e.append(
+                (
+                    geo.rotation_error_deg(sol.R_world_from_cam_33, R),
+                    geo.translation_error(sol.centre_3, c),
+                )
+            )
+    ransac, joint = np.median(errors[0], axis=0), np.median(errors[10], axis=0)
+    assert joint[1] < ransac[1] / 3, (ransac, joint)
+    assert joint[0] < ransac[0], (ransac, joint)
+
+
 def test_errors_closed_form():
     R = geo.rotation_from_axis_angle([0, 0, np.deg2rad(3.0)])
     assert np.isclose(geo.rotation_error_deg(R, np.eye(3)), 3.0)
@@ -151,6 +202,8 @@ def test_pose_neighbours_beyond_a_distance_equal_the_rule_on_the_far_poses():
 
 class _RaysModel:
     """A stand-in regressor that predicts the given rays for every image."""
+
+    centre, scale = torch.zeros(3), torch.tensor(1.0)  # its normalised frame: the world's
 
     def __init__(self, d, m, uv):
         self.out = [torch.as_tensor(a, dtype=torch.float32) for a in (d, m)]

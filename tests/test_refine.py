@@ -41,7 +41,10 @@ def test_npr_keeps_the_pose_when_nothing_matches():
 
 class OracleRegressor:
     """Predicts the true rays of a known camera (plus a corrupted block of patches), so that
-    localize() is checked on rays whose truth is known."""
+    localize() is checked on rays whose truth is known. Its normalised frame is not the
+    world's, so the pose also comes back through localize()'s change of frame."""
+
+    centre, scale = torch.tensor([0.3, -0.2, 1.0]), torch.tensor(0.7)
 
     def __init__(self, K, R, c, width, height, patch, rng):
         self.uv = geo.patch_centres(width, height, patch)
