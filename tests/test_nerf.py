@@ -271,20 +271,30 @@ def test_table_gradient_bincount_and_index_add_agree():
         assert got.dtype == torch.float64 and torch.allclose(got, expect, atol=1e-12)
 
 
-def test_field_colour_is_the_mlp_of_features_direction_and_appearance():
+@pytest.mark.parametrize("degree", [3, 1, 0])
+def test_field_colour_is_the_mlp_of_features_direction_and_appearance(degree):
     torch.manual_seed(0)
-    model = nerf.SceneNerf(dataclasses.replace(SPHERE_NERF, log2_table_size=10), 3).double()
+    config = dataclasses.replace(SPHERE_NERF, log2_table_size=10, sh_degree=degree)
+    model = nerf.SceneNerf(config, 3).double()
     x = torch.randn(4, 5, 3, dtype=torch.float64)
     d = torch.nn.functional.normalize(torch.randn(4, 3, dtype=torch.float64), dim=-1)
     app = torch.randn(4, model.config.appearance_dim, dtype=torch.float64)
     density, rgb = model.field(x, d, app)
     h = model.density_mlp(model.enc(nerf_model._to_unit_cube(x.reshape(-1, 3)))).reshape(4, 5, -1)
+    sh = nerf.sh_encoding(d)[:, : (degree + 1) ** 2]
     inputs = torch.cat(  # every sample's input, the per-ray terms repeated
-        [h[..., 1:], nerf.sh_encoding(d)[:, None].expand(4, 5, 16), app[:, None].expand(4, 5, -1)],
-        -1,
+        [h[..., 1:], sh[:, None].expand(4, 5, -1), app[:, None].expand(4, 5, -1)], -1
     )
     assert torch.allclose(rgb, torch.sigmoid(model.colour_mlp(inputs)), atol=1e-12)
     assert torch.allclose(density, torch.nn.functional.softplus(h[..., 0] - 1), atol=1e-12)
+    # the same points seen along other directions: the same colour at degree 0 only
+    _, rgb_turned = model.field(x, d.flip(0), app)
+    assert torch.allclose(rgb_turned, rgb, atol=1e-12) == (degree == 0)
+
+
+def test_sh_degree_outside_0_to_3_is_refused():
+    with pytest.raises(ValueError, match="sh_degree"):
+        nerf.SceneNerf(dataclasses.replace(SPHERE_NERF, sh_degree=4), 3)
 
 
 def test_contraction():

@@ -5,6 +5,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+from .. import presets
+
 log = logging.getLogger("nacr")
 
 
@@ -26,6 +28,9 @@ class NerfConfig:
     """Geometry features passed from the density MLP to the colour MLP."""
     appearance_dim: int = 16
     """Per-image appearance embedding size."""
+    sh_degree: int = presets.option(3)
+    """Degree of the spherical harmonics of the view direction that the colour MLP sees, 0-3
+    ((degree + 1)^2 values; 0: one constant, a colour that does not depend on the view)."""
     proposal_levels: int = 4
     """Hash-grid levels of each proposal network."""
     proposal_log2_table_size: int = 12

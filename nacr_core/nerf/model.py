@@ -55,7 +55,12 @@ class SceneNerf(nn.Module):
             c.levels, c.features_per_level, c.log2_table_size, c.base_resolution, c.max_resolution
         )
         self.density_mlp = _mlp(self.enc.out_dim, c.hidden, 1 + c.geo_features)
-        self.colour_mlp = _mlp(c.geo_features + 16 + c.appearance_dim, c.hidden, 3, layers=2)
+        if not 0 <= c.sh_degree <= 3:
+            raise ValueError(f"NerfConfig.sh_degree must be 0-3, got {c.sh_degree}")
+        self.sh_values = (c.sh_degree + 1) ** 2
+        self.colour_mlp = _mlp(
+            c.geo_features + self.sh_values + c.appearance_dim, c.hidden, 3, layers=2
+        )
         self.appearance = nn.Embedding(max(num_images, 1), c.appearance_dim)
         nn.init.normal_(self.appearance.weight, std=0.01)
         # logits of the colour an empty ray ends on (`fit` starts it from the images' border
@@ -101,7 +106,9 @@ class SceneNerf(nn.Module):
         density = F.softplus(h[:, 0] - 1.0).reshape(R, S)
         first, g = self.colour_mlp[0], self.config.geo_features
         per_ray = F.linear(
-            torch.cat([sh_encoding(d_R3), app_RA], -1), first.weight[:, g:], first.bias
+            torch.cat([sh_encoding(d_R3)[:, : self.sh_values], app_RA], -1),
+            first.weight[:, g:],
+            first.bias,
         )
         hidden = F.linear(h[:, 1:], first.weight[:, :g]).reshape(R, S, -1) + per_ray[:, None]
         return density, torch.sigmoid(self.colour_mlp[1:](hidden))
