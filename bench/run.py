@@ -4,6 +4,11 @@ peer, ablations and scaling. Prints JSON lines and a table.
     python -m bench.run [--scenes demo fox temple_ring] [--preset cpu] [--ablations]
                         [--scaling] [--scaling-preset P] [--scaling-factors 1 4 16]
                         [--scaling-map-only 50] [--skip-scene-rows] [--out bench-artifacts]
+                        [--set '{"nerf": {"depth_weight": 0.3}}']
+
+--set: settings merged over --preset's for this run, per component (the keys of
+nacr_core.presets.PRESETS' entries); a changed setting re-keys the stages it reaches, so
+the variant's artifacts sit beside the preset's own.
 
 --scaling: the demo with N times its mapping frames (demo_xN, the same queries), evaluated
 end to end for each --scaling-factors N and mapped only for each --scaling-map-only N.
@@ -44,6 +49,61 @@ METRIC_KEYS = (
     "recall_5pct_5deg",
     "seconds_per_query",
 )
+
+
+def config_classes() -> dict:
+    """The config dataclass of each preset component."""
+    from nacr_core import (
+        classical,
+        datasets,
+        demo,
+        localize,
+        nerf,
+        novel_views,
+        quality,
+        refine,
+        regressor,
+        training,
+    )
+
+    return {
+        "ingest": datasets.IngestConfig,
+        "demo": demo.DemoConfig,
+        "nerf": nerf.NerfConfig,
+        "classical": classical.ClassicalConfig,
+        "novel_views": novel_views.NovelViewConfig,
+        "quality": quality.QualityConfig,
+        "regressor": regressor.RegressorConfig,
+        "stage1": training.TrainConfig,
+        "stage2": training.TrainConfig,
+        "localize": localize.LocalizeConfig,
+        "refine": refine.RefineConfig,
+    }
+
+
+@contextmanager
+def preset_settings(preset: str, settings: dict):
+    """`preset` with `settings` ({component: {field: value}}) merged over it for the block,
+    each checked against its component's config first."""
+    from nacr_core import presets
+
+    classes = config_classes()
+    for component, values in settings.items():
+        if component not in classes or not isinstance(values, dict):
+            raise ValueError(
+                f"--set takes {{component: {{field: value}}}} with components {sorted(classes)};"
+                f" got {component!r}: {values!r}"
+            )
+        presets.resolve(preset, component, classes[component], **values)
+    saved = presets.PRESETS[preset]
+    presets.PRESETS[preset] = {
+        **saved,
+        **{c: {**saved.get(c, {}), **v} for c, v in settings.items()},
+    }
+    try:
+        yield
+    finally:
+        presets.PRESETS[preset] = saved
 
 
 @contextmanager
@@ -283,13 +343,26 @@ def main(argv=None) -> list[dict]:
     ap.add_argument(
         "--scaling-preset", default=None, help="preset of the scaling rows (default: --preset)"
     )
+    ap.add_argument(
+        "--set",
+        type=json.loads,
+        default={},
+        metavar="JSON",
+        help='settings over --preset\'s, e.g. \'{"nerf": {"depth_weight": 0.3}}\'',
+    )
     args = ap.parse_args(argv)
+    with preset_settings(args.preset, args.set):
+        return run_benches(args)
+
+
+def run_benches(args) -> list[dict]:
     rows = [run_solver()]
     for scene in present(args.scenes):
         if not args.skip_scene_rows:
             row = run_scene(scene, args.preset, args.out)
             row.update(run_classical(scene, args.preset, args.out))
             row["bench"] = "scene"
+            row["settings"] = args.set
             rows.append(row)
             print(json.dumps(row), flush=True)
         if args.ablations:

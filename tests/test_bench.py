@@ -294,3 +294,30 @@ def test_hashgrid_bench_times_both_paths_and_finds_them_equal(capsys):
     if len(rows) == 2:  # features, table gradients and losses: the same up to rounding
         assert 0 <= rows[0]["max difference"] <= 1e-6
     assert "| path |" in capsys.readouterr().out
+
+
+def test_set_merges_settings_over_the_preset_for_the_run_alone():
+    import copy
+
+    import pipeline
+    from nacr_core import nerf as nerf_core
+    from nacr_core import presets
+
+    def key(stage):
+        return getattr(pipeline, stage)(scene="demo", preset="cpu").settings_key()
+
+    before, keys = copy.deepcopy(presets.PRESETS), {s: key(s) for s in ("IngestScene", "FitNerf")}
+    with run.preset_settings("cpu", {"nerf": {"depth_weight": 0.3}}):
+        cfg = presets.resolve("cpu", "nerf", nerf_core.NerfConfig)
+        # the one setting changes, the preset's others stay, and the stage it reaches re-keys
+        assert (cfg.depth_weight, cfg.steps) == (0.3, before["cpu"]["nerf"]["steps"])
+        assert key("FitNerf") != keys["FitNerf"] and key("IngestScene") == keys["IngestScene"]
+    assert presets.PRESETS == before and key("FitNerf") == keys["FitNerf"]
+    with pytest.raises(ValueError, match="components"), run.preset_settings("cpu", {"nerv": {}}):
+        pass
+    with pytest.raises(ValueError, match="no fields"):
+        with run.preset_settings("cpu", {"nerf": {"depth_wieght": 0.3}}):
+            pass
+    assert presets.PRESETS == before
+    # every component a preset sets can be set
+    assert set().union(*presets.PRESETS.values()) <= set(run.config_classes())
