@@ -22,6 +22,13 @@ def test_depth_loss_closed_form():
     assert loss([0.0, 0.0, 1.0]) == pytest.approx(1.0)  # the far bin: capped
     assert loss([0.0, 0.5, 0.0]) == pytest.approx(0.5)  # half the ray stops nowhere
     assert loss([0.0, 0.0, 0.0]) == pytest.approx(1.0)
+    # a tolerance of 0.1 of z costs nothing within 0.25 of it and takes 0.1 off each bin's
+    # error beyond, the cap kept
+    tol = lambda w, z=z: float(nerf.depth_loss(t, torch.tensor([w]), z, 0.1))  # noqa: E731
+    assert tol([1.0, 0.0, 0.0]) == pytest.approx(0.4 - 0.1)
+    assert tol([0.0, 0.0, 1.0]) == pytest.approx(1.0)
+    assert tol([0.0, 1.0, 0.0], torch.tensor([2.3])) == pytest.approx(0.0)  # 0.2 / 2.3 < 0.1
+    assert tol([0.0, 0.5, 0.0]) == pytest.approx(0.5)
 
 
 def test_depth_loss_moves_the_termination_to_the_known_depth():

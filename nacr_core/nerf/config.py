@@ -73,6 +73,10 @@ class NerfConfig:
     depth_weight: float = 0.1
     """Weight of the sparse depth loss (`depth_loss`) on rays through keypoints triangulated
     from the mapping images at their known poses (0: off)."""
+    depth_tolerance: float = presets.option(0.0)
+    """Relative depth error the sparse depth loss leaves unpenalised: a triangulated depth is
+    only as exact as its keypoints, and within that the loss need not pull the ray's
+    termination against what the colours ask."""
     depth_rays: int = 256
     """Sparse-depth rays per step."""
     opacity_weight: float = 0.0

@@ -203,7 +203,9 @@ def fit(
             + config.distortion_weight * distortion_loss(s, out["weights"])
         )
         if use_depth:
-            loss = loss + config.depth_weight * depth_loss(out["t"][B:], out["weights"][B:], z)
+            loss = loss + config.depth_weight * depth_loss(
+                out["t"][B:], out["weights"][B:], z, config.depth_tolerance
+            )
         if config.opacity_weight > 0:
             loss = loss + config.opacity_weight * out["acc"][:B].mean()
         if config.grid_decay > 0:

@@ -71,13 +71,16 @@ def median_depth(t_RS1: torch.Tensor, w_RS: torch.Tensor) -> torch.Tensor:
     return (t0 + frac * (t1 - t0))[..., 0]
 
 
-def depth_loss(t_RS1: torch.Tensor, w_RS: torch.Tensor, z_R: torch.Tensor) -> torch.Tensor:
+def depth_loss(
+    t_RS1: torch.Tensor, w_RS: torch.Tensor, z_R: torch.Tensor, tolerance: float = 0.0
+) -> torch.Tensor:
     """Sparse depth supervision: the expected error of the ray's termination against the
-    known depth z, each bin's error relative to z and capped at 1, and a ray that stops
-    nowhere (1 - accumulation) counted at the cap. Smallest when all weight lies in the bin
-    that holds z; every bin's weight gets a gradient, wherever the mass sits now."""
+    known depth z, each bin's error relative to z, less `tolerance` (a relative error that
+    costs nothing) and capped at 1, and a ray that stops nowhere (1 - accumulation) counted
+    at the cap. Smallest when all weight lies in bins within the tolerance of z; every
+    bin's weight outside it gets a gradient, wherever the mass sits now."""
     mid = (t_RS1[..., 1:] + t_RS1[..., :-1]) / 2
-    err = ((mid - z_R[:, None]).abs() / z_R[:, None]).clamp(max=1.0)
+    err = ((mid - z_R[:, None]).abs() / z_R[:, None] - tolerance).clamp(0.0, 1.0)
     return ((w_RS * err).sum(-1) + (1 - w_RS.sum(-1)).clamp_min(0)).mean()
 
 
