@@ -288,25 +288,32 @@ def solve_pose(
     dist = ray_distance(centres, d, m_N3)
     best = np.argmax(((dist < thr) * wm).sum(1))
     c = centres[best]
+
+    def centre_inliers(c):
+        return ray_distance(c[None], d, m_N3)[0] < thr
+
     for _ in range(config.refine_iterations):
-        inl_c = ray_distance(c[None], d, m_N3)[0] < thr
+        inl_c = centre_inliers(c)
         if inl_c.sum() >= 2:
             c = centre_from_rays(d[inl_c], m_N3[inl_c], wm[inl_c])
-    inl_c = ray_distance(c[None], d, m_N3)[0] < thr
 
     # --- rotation
     idx = _sample_pairs(rng, wd, H)
     Rs = rotation_from_directions(cam_dirs_N3[idx], d[idx])
     cos_thr = np.cos(np.deg2rad(config.angle_threshold_deg))
+
+    def rotation_inliers(R):
+        return (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+
     # cos(angle) = d^T R u = <vec(R), vec(d u^T)>: one (H, 9) x (9, N) product
     cosang = Rs.reshape(H, 9) @ (d[:, :, None] * cam_dirs_N3[:, None, :]).reshape(-1, 9).T
     best = np.argmax(((cosang > cos_thr) * wd).sum(1))
     R = Rs[best]
     for _ in range(config.refine_iterations):
-        inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+        inl_r = rotation_inliers(R)
         if inl_r.sum() >= 2:
             R = rotation_from_directions(cam_dirs_N3[inl_r], d[inl_r], wd[inl_r])
-    inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+    inl_c, inl_r = centre_inliers(c), rotation_inliers(R)
     both = inl_c & inl_r
     if config.joint_iterations and both.sum() >= 3:
         R, c = refine_pose_on_rays(
@@ -319,8 +326,7 @@ def solve_pose(
             wm[both],
             config.joint_iterations,
         )
-        inl_c = ray_distance(c[None], d, m_N3)[0] < thr
-        inl_r = (cam_dirs_N3 @ R.T * d).sum(1) > cos_thr
+        inl_c, inl_r = centre_inliers(c), rotation_inliers(R)
     return PoseFromRays(R, c, inl_c, inl_r)
 
 
