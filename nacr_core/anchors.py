@@ -6,7 +6,9 @@ keypoints only; a self-check (the frame's lifted keypoints must recover its near
 frame's known pose); optionally verification by the neighbouring frames (a lifted point must
 reproject onto the keypoint it matches there) and triangulation along the keypoint's ray from
 those matches. A NeRF whose depth is wrong at a frame fails the self-check there, and that
-frame is not used as an anchor."""
+frame is not used as an anchor. With a gate looser than the verification's bound
+(`anchor_gate_px`), matches that the NeRF's depth only roughly explains are triangulated too,
+and the triangulated point, not the NeRF's, must then reproject onto every match."""
 
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ INDEX_FIELDS = (
     "anchor_verify_baseline",
     "anchor_verify_beyond",
     "anchor_triangulate",
+    "anchor_gate_px",
 )
 """The RefineConfig fields an index depends on (and its artifact version keys on)."""
 
@@ -117,6 +120,27 @@ def confirmed(n: int, matches) -> np.ndarray:
     for idx, _ in matches:
         ok[idx] = True
     return ok
+
+
+def within(matches, X_N3, views, max_px: float) -> list:
+    """`verifying_matches`' matches whose world point reprojects within max_px there."""
+    out = []
+    for (idx, m_uv), (_, _, K, R, c) in zip(matches, views):
+        ok = reprojects_within(m_uv, X_N3[idx], K, R, c, max_px)
+        out.append((idx[ok], m_uv[ok]))
+    return out
+
+
+def confirmed_by_all(matches, X_N3, views, config) -> np.ndarray:
+    """(N,) bool: the keypoints matched in at least one view whose world point (NaN: none)
+    reprojects within `anchor_verify_px` in every view that matched them."""
+    n = len(X_N3)
+    seen, ok = np.zeros(n, int), np.zeros(n, int)
+    for idx, _ in matches:
+        np.add.at(seen, idx, 1)
+    for idx, _ in within(matches, X_N3, views, config.anchor_verify_px):
+        np.add.at(ok, idx, 1)
+    return (seen > 0) & (ok == seen)
 
 
 def depth_along_rays(origin_3, rays_N3, t0_N, matches, views, max_rel: float):
@@ -280,14 +304,19 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
             (*feats[i], cameras[i][0], R_N33[i], centres_N3[i])
             for i in _verifying_frames(j, X_good, R, c, near, config)
         ]
-        hits = verifying_matches(uv, desc, X, views, config, config.anchor_verify_px)
-        verified = confirmed(len(uv), hits)
+        gate = max(config.anchor_gate_px, config.anchor_verify_px)
+        hits = verifying_matches(uv, desc, X, views, config, gate)
+        verified = confirmed(len(uv), within(hits, X, views, config.anchor_verify_px))
         if config.anchor_triangulate > 0:
             rays = geo.cam_directions(uv, K) @ R.T
             t0 = np.linalg.norm(X - c, axis=1)
             t = depth_along_rays(c, rays, t0, hits, views, config.anchor_triangulate)
-            moved = verified & np.isfinite(t)
-            X[moved] = c + rays[moved] * t[moved, None]
+            X_t = c + rays * t[:, None]
+            # a keypoint the NeRF's depth verified, or whose triangulated point every view
+            # that matched it confirms (the same where the gate is the verification's bound)
+            moved = np.isfinite(t) & (verified | confirmed_by_all(hits, X_t, views, config))
+            X[moved] = X_t[moved]
+            verified |= moved
         X[~verified] = np.nan
     return Anchor(uv, desc, X), np.stack([lifted, verified, moved], 1), check
 

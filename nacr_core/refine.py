@@ -17,6 +17,7 @@ import numpy as np
 
 from data_contracts import NPR_STEPS
 
+from . import presets
 from .anchors import Anchor, AnchorIndex, anchor_correspondences, lift
 from .matching import extract, match, solve, support
 
@@ -110,6 +111,15 @@ class RefineConfig:
     the verifying frames give at their known poses (`depth_along_rays`), where one pixel
     there moves that depth by at most this fraction; the NeRF's depth stays elsewhere (0:
     off; `cpu`: 0.03)
+    (docs/EXPERIMENTS.md: Triangulated anchor points)."""
+
+    anchor_gate_px: float = presets.option(0.0)
+    """> `anchor_verify_px` (with `anchor_triangulate`): the matches in the verifying frames
+    whose NeRF point reprojects within this looser bound are triangulated too, and a keypoint
+    whose triangulated point reprojects within `anchor_verify_px` in every frame that matched
+    it is kept, so that a NeRF depth a little off still yields an anchor point from the
+    matches; a keypoint that triangulation cannot fix still needs its NeRF point within
+    `anchor_verify_px` (0: the gate is `anchor_verify_px`)
     (docs/EXPERIMENTS.md: Triangulated anchor points)."""
 
     def __post_init__(self):

@@ -403,6 +403,29 @@ def test_triangulated_anchor_points_leave_the_nerf_depth_error_behind():
     assert geo.reprojection_errors(P, tri.X_N3[kept], tri.uv_N2[kept])[0].max() < 1e-6
 
 
+def test_a_looser_gate_triangulates_points_whose_nerf_depth_is_off():
+    """With the lower half of an anchor's depth 5% off, verification at 0.5 px drops that
+    half; a gate of 8 px lets its matches triangulate it, and the points it keeps lie on the
+    true surface, each on its ray. A gate of the verification's own bound changes nothing."""
+    cfg = dict(anchor_verify_px=0.5, anchor_triangulate=0.1)
+    exact = anchor_scene(AnalyticRenderer)[3].frames[3]
+    _, K, _, plain, mapping = anchor_scene(LowerHalfOff, **cfg)
+    gated = anchor_scene(LowerHalfOff, anchor_gate_px=8.0, **cfg)[3].frames[3]
+    lower = gated.uv_N2[:, 1] > 72
+    kept_plain = np.isfinite(plain.frames[3].X_N3).all(1)
+    kept = np.isfinite(gated.X_N3).all(1)
+    assert not kept_plain[lower].any() and kept[lower].sum() >= 10
+    assert (kept | ~kept_plain).all()  # every point verification kept is kept
+    err = np.linalg.norm(gated.X_N3[kept] - exact.X_N3[kept], axis=1)
+    depth = np.linalg.norm(exact.X_N3[kept] - mapping[3][1], axis=1)
+    assert np.median(err[lower[kept]] / depth[lower[kept]]) < 0.005  # 5% off before
+    P = geo.projection_matrix(K, *mapping[3])
+    assert geo.reprojection_errors(P, gated.X_N3[kept], gated.uv_N2[kept])[0].max() < 1e-6
+    same = anchor_scene(LowerHalfOff, anchor_gate_px=0.5, **cfg)[3]
+    for a, b in zip(plain.frames, same.frames):
+        np.testing.assert_array_equal(a.X_N3, b.X_N3)
+
+
 def test_verifying_frames_at_a_baseline_catch_the_depth_error_of_a_dense_capture():
     """A capture 4 times as dense as the demo's loop whose depth is 5% long on the lower half
     of every image: verified by its nearest frames (a hundredth of the depth away, where 5%
