@@ -6,9 +6,11 @@ lines (per variant and scene: accuracy, NPR seconds a query split into its steps
 build time and size) and a table.
 
     python -m bench.npr [--out bench-artifacts] [--scenes demo fox temple_ring] [--preset cpu]
-                        [--variant '{"anchor_verify_px": 0}' ...]
+                        [--variant '{"anchor_verify_px": 0}' ...] [--set JSON]
 
 A variant is a JSON object of RefineConfig fields over the preset's; none given: the preset.
+--set: the map's settings over the preset's, as bench.run's (the map bench.run built with
+them).
 
 --more-queries N (demo scenes): also N queries that the scene lacks, rendered along a path of
 the query sequence's kind and lit as its queries (`demo.more_queries`), each refined from its
@@ -26,7 +28,15 @@ from pathlib import Path
 import luigi
 import numpy as np
 
-from bench.run import data_root_for, present, roots, scene_parser, table
+from bench.run import (
+    add_set_option,
+    data_root_for,
+    present,
+    preset_settings,
+    roots,
+    scene_parser,
+    table,
+)
 from nacr_core import anchors, demo, metrics, nerf, presets, refine
 from nacr_core import geometry as geo
 from tasks.anchors import read_index
@@ -102,6 +112,7 @@ def run_variant(
         **{k: summary[k] for k in ("queries", "median_rot_deg", "median_trans_rel")},
         "per_query_rot_deg": [round(float(r), 4) for r in err.rot_deg],
         "anchors_trusted": int(index.trusted.sum()),
+        "anchor_points": sum(int(np.isfinite(a.X_N3).all(1).sum()) for a in index.frames),
         "mapping_frames": len(train),
         "index_s": index_s,
         "index_mb": index_mb,
@@ -155,7 +166,13 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--variant", action="append", type=json.loads, default=None)
     ap.add_argument("--more-queries", type=int, default=0, metavar="N")
     ap.add_argument("--start-error", type=float, nargs=2, default=(5.0, 0.1))
+    add_set_option(ap)
     args = ap.parse_args(argv)
+    with preset_settings(args.preset, args.set):
+        return run_benches(args)
+
+
+def run_benches(args) -> list[dict]:
     rows = []
     for scene in present(args.scenes):
         dirs = map_dirs(scene, args.preset, args.out)
@@ -173,6 +190,7 @@ def main(argv=None) -> list[dict]:
         *(f"{s}_s" for s in refine.STEPS),
         "renders",
         "median_inliers",
+        "anchor_points",
         "index_s",
     ]
     if any("more_queries" in r for r in rows):

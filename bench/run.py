@@ -315,6 +315,17 @@ def scene_parser(doc: str) -> argparse.ArgumentParser:
     return ap
 
 
+def add_set_option(ap: argparse.ArgumentParser) -> None:
+    """--set JSON: settings over --preset's for the run (`preset_settings`)."""
+    ap.add_argument(
+        "--set",
+        type=json.loads,
+        default={},
+        metavar="JSON",
+        help='settings over --preset\'s, e.g. \'{"nerf": {"depth_weight": 0.3}}\'',
+    )
+
+
 def present(scenes: list[str]) -> list[str]:
     """The scenes that can run here: the demo (`demo_xN` too), and the real scenes found
     under SHARED."""
@@ -343,13 +354,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument(
         "--scaling-preset", default=None, help="preset of the scaling rows (default: --preset)"
     )
-    ap.add_argument(
-        "--set",
-        type=json.loads,
-        default={},
-        metavar="JSON",
-        help='settings over --preset\'s, e.g. \'{"nerf": {"depth_weight": 0.3}}\'',
-    )
+    add_set_option(ap)
     args = ap.parse_args(argv)
     with preset_settings(args.preset, args.set):
         return run_benches(args)

@@ -123,6 +123,9 @@ def test_bench_harness_smoke(tmp_path, monkeypatch):
     steps = sum(base[f"{s}_s"] for s in ("features", "matching", "pnp", "render"))
     assert 0 < steps <= base["seconds_per_query"] and base["median_inliers"] >= 0
     assert base["index_s"] > 0 and base["index_mb"] > 0
+    index_dir = tmp_path / "artifacts" / "demo" / "BuildAnchorIndex" / "latest"
+    figures = json.loads((index_dir / "manifest.json").read_text())["figures"]
+    assert base["anchor_points"] == bare["anchor_points"] == figures["points"]
 
     # bench.fit: Stage 1 alone with the preset's settings and TrainStage1's own seed trains
     # the map's Stage 1 again, so its figures are those of TrainStage1's regressor
