@@ -120,7 +120,7 @@ class RefineConfig:
     it is kept, so that a NeRF depth a little off still yields an anchor point from the
     matches; a keypoint that triangulation cannot fix still needs its NeRF point within
     `anchor_verify_px` (0: the gate is `anchor_verify_px`)
-    (docs/EXPERIMENTS.md: Triangulated anchor points)."""
+    (docs/EXPERIMENTS.md: Held-out NeRF error, a looser gate for the anchors)."""
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
