@@ -112,7 +112,7 @@ def run_variant(
         **{k: summary[k] for k in ("queries", "median_rot_deg", "median_trans_rel")},
         "per_query_rot_deg": [round(float(r), 4) for r in err.rot_deg],
         "anchors_trusted": int(index.trusted.sum()),
-        "anchor_points": sum(int(np.isfinite(a.X_N3).all(1).sum()) for a in index.frames),
+        "anchor_points": index.points,
         "mapping_frames": len(train),
         "index_s": index_s,
         "index_mb": index_mb,

@@ -131,14 +131,14 @@ def within(matches, X_N3, views, max_px: float) -> list:
     return out
 
 
-def confirmed_by_all(matches, X_N3, views, config) -> np.ndarray:
+def confirmed_by_all(matches, X_N3, views, max_px: float) -> np.ndarray:
     """(N,) bool: the keypoints matched in at least one view whose world point (NaN: none)
-    reprojects within `anchor_verify_px` in every view that matched them."""
+    reprojects within max_px in every view that matched them."""
     n = len(X_N3)
     seen, ok = np.zeros(n, int), np.zeros(n, int)
     for idx, _ in matches:
         np.add.at(seen, idx, 1)
-    for idx, _ in within(matches, X_N3, views, config.anchor_verify_px):
+    for idx, _ in within(matches, X_N3, views, max_px):
         np.add.at(ok, idx, 1)
     return (seen > 0) & (ok == seen)
 
@@ -184,6 +184,11 @@ class AnchorIndex:
     @functools.cached_property
     def neighbours(self) -> geo.PoseNeighbours:
         return geo.PoseNeighbours(self.R_N33, self.centres_N3)
+
+    @property
+    def points(self) -> int:
+        """The keypoints lifted to a world point, over every frame."""
+        return sum(int(np.isfinite(a.X_N3).all(1).sum()) for a in self.frames)
 
     @property
     def scale(self) -> float:
@@ -304,17 +309,18 @@ def _frame_anchor(j, nerf, feats, cameras, R_N33, centres_N3, near, config):
             (*feats[i], cameras[i][0], R_N33[i], centres_N3[i])
             for i in _verifying_frames(j, X_good, R, c, near, config)
         ]
-        gate = max(config.anchor_gate_px, config.anchor_verify_px)
-        hits = verifying_matches(uv, desc, X, views, config, gate)
-        verified = confirmed(len(uv), within(hits, X, views, config.anchor_verify_px))
+        px = config.anchor_verify_px
+        gated = config.anchor_gate_px > px
+        hits = verifying_matches(uv, desc, X, views, config, config.anchor_gate_px if gated else px)
+        verified = confirmed(len(uv), within(hits, X, views, px) if gated else hits)
         if config.anchor_triangulate > 0:
             rays = geo.cam_directions(uv, K) @ R.T
             t0 = np.linalg.norm(X - c, axis=1)
             t = depth_along_rays(c, rays, t0, hits, views, config.anchor_triangulate)
             X_t = c + rays * t[:, None]
-            # a keypoint the NeRF's depth verified, or whose triangulated point every view
-            # that matched it confirms (the same where the gate is the verification's bound)
-            moved = np.isfinite(t) & (verified | confirmed_by_all(hits, X_t, views, config))
+            moved = np.isfinite(t) & verified
+            if gated:  # also where every view that matched it confirms the triangulated point
+                moved |= np.isfinite(t) & confirmed_by_all(hits, X_t, views, px)
             X[moved] = X_t[moved]
             verified |= moved
         X[~verified] = np.nan

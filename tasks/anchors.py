@@ -56,13 +56,12 @@ class BuildAnchorIndex(ArtifactTask):
             log.info,
         )
         write_index(index, [fs.frame_ids[i] for i in train], out_dir)
-        kept = sum(int(np.isfinite(a.X_N3).all(1).sum()) for a in index.frames)
         return {
             "matcher": index.matcher,
             "frames": len(train),
             "trusted": int(index.trusted.sum()),
             "keypoints": sum(len(a.uv_N2) for a in index.frames),
-            "points": kept,
+            "points": index.points,
             "check_median_deg": float(np.median(index.checks[:, 0])) if len(train) else None,
         }
 
