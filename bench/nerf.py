@@ -1,7 +1,8 @@
 """Where a scene NeRF's held-out error lies: per held-out view its PSNR over the image, the
 content (the hull of the SIFT points it shares with its nearest mapping views) against the
 rest and the centre against the border, and its depth at those points over the scene scale
-(`nacr_core.nerf.heldout`, what FitNerf reports). Reads the NeRF of
+(`nacr_core.nerf.heldout`, what FitNerf reports), and how much of the error its worst 1% of
+pixels carry (`heldout.worst_pixels`). Reads the NeRF of
 <out>/artifacts/<scene>/FitNerf/latest, built where there is none.
 
     python -m bench.nerf [--scenes demo fox temple_ring] [--preset cpu] [--out bench-artifacts]
@@ -26,6 +27,7 @@ import json
 import time
 
 import luigi
+import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import classical, nerf, presets
@@ -43,6 +45,8 @@ KEYS = [
     "psnr_background",
     "psnr_centre",
     "psnr_border",
+    "worst_1pct_share",
+    "psnr_without_worst_1pct",
     "depth_err_rel",
     "depth_points",
 ]
@@ -81,6 +85,8 @@ def run(scene: str, preset: str, out, appearance=False, coverage=False) -> list[
             r["psnr_right_fitted_code"] = heldout.fitted_code_psnr(model, rgb, *pose)
         cover = heldout.psnr_by_coverage(model, *views, renders=renders) if coverage else []
     summary = {"scene": scene, "view": "all", **heldout.summary(per_view)}
+    for k in ("worst_1pct_share", "psnr_without_worst_1pct"):
+        summary[k] = float(np.mean([p[k] for p in per_view]))
     for k in ("psnr_right_mean_code", "psnr_right_fitted_code") if appearance else ():
         summary[k] = sum(r[k] for r in rows) / len(rows)
     return [*rows, summary, *({"scene": scene, **c} for c in cover)]

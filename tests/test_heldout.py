@@ -32,6 +32,25 @@ def test_view_errors_by_region_and_depth_are_the_closed_forms():
     assert not heldout.regions((H, W), uv[:2])["content"].any()
 
 
+def test_worst_pixels_share_and_the_psnr_without_them_are_the_closed_forms():
+    real = np.full((H, W, 3), 0.5)
+    rendered = real + 0.1  # squared error 0.01 everywhere ...
+    n = H * W // 100
+    far = np.random.default_rng(0).choice(H * W, n, replace=False)
+    rendered.reshape(-1, 3)[far] = 1.0  # ... but 0.25 at the worst 1% of the pixels
+    share, psnr = heldout.worst_pixels(rendered, real)
+    assert share == pytest.approx(n * 0.25 / (n * 0.25 + (H * W - n) * 0.01))
+    assert psnr == pytest.approx(20.0)
+    e = heldout.view_errors(
+        rendered, np.ones((H, W)), real, np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(3), scale=1.0
+    )
+    assert (e["worst_1pct_share"], e["psnr_without_worst_1pct"]) == pytest.approx((share, psnr))
+    # error spread evenly: the worst 1% carry their share of it, and the rest scores the PSNR
+    share, psnr = heldout.worst_pixels(real + 0.1, real)
+    assert share == pytest.approx(n / (H * W))
+    assert psnr == pytest.approx(20.0)
+
+
 def test_held_out_view_of_the_exact_room_has_exact_depth_at_the_points_it_sees():
     """Points a fifth view shares with four mapping renders of the room, triangulated at the
     true poses: each lies on its keypoint's ray at the caster's depth, so the caster, taken

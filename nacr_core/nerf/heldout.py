@@ -1,8 +1,8 @@
 """Where a NeRF's error on views it was not fitted on lies. Per held-out view: PSNR over the
 whole image, over the content (the hull of the SIFT points it shares with its nearest
 mapping views, triangulated at the known poses) against the rest, and over the image centre
-against its border; and the NeRF's depth at those points' keypoints against their
-distance, over the scene scale."""
+against its border; the share of its error in its worst pixels; and the NeRF's depth at
+those points' keypoints against their distance, over the scene scale."""
 
 from __future__ import annotations
 
@@ -67,12 +67,30 @@ def regions(shape_hw, uv_M2) -> dict[str, np.ndarray]:
     return {"content": content, "background": ~content, "centre": centre, "border": ~centre}
 
 
+WORST_SHARE = 0.01
+"""The share of a view's pixels, those furthest off, that `worst_pixels` sets apart."""
+
+
+def worst_pixels(rendered_rgb, real_rgb, share: float = WORST_SHARE) -> tuple[float, float]:
+    """(the share of the view's squared error that its worst `share` of pixels carry, the
+    PSNR over the other pixels): whether a view's error is spread over it or held by a few
+    pixels far off (thin structure, holes)."""
+    se = ((np.asarray(rendered_rgb) - np.asarray(real_rgb)) ** 2).mean(-1).ravel()
+    n = max(1, int(len(se) * share))
+    worst = np.partition(se, len(se) - n)[len(se) - n :].sum()
+    rest = (se.sum() - worst) / max(len(se) - n, 1)
+    return float(worst / max(se.sum(), 1e-20)), float(-10 * np.log10(max(rest, 1e-10)))
+
+
 def view_errors(rendered_rgb, depth_hw, real_rgb, uv_M2, X_M3, centre_3, scale: float) -> dict:
-    """One held-out view's figures: psnr, psnr_<region> for each of `regions`, and the
-    median relative depth error at its seen points (None without any) and their count.
-    `rendered_rgb`, `real_rgb`: (H, W, 3) in [0, 1]; depth along each pixel's unit ray."""
+    """One held-out view's figures: psnr, psnr_<region> for each of `regions`, the share of
+    the squared error in its worst 1% of pixels and the PSNR over the rest (`worst_pixels`),
+    and the median relative depth error at its seen points (None without any) and their
+    count. `rendered_rgb`, `real_rgb`: (H, W, 3) in [0, 1]; depth along each pixel's unit
+    ray."""
     h, w = depth_hw.shape
     out = {"psnr": _psnr(rendered_rgb, real_rgb, np.ones((h, w), bool))}
+    out["worst_1pct_share"], out["psnr_without_worst_1pct"] = worst_pixels(rendered_rgb, real_rgb)
     for name, mask in regions((h, w), uv_M2).items():
         out[f"psnr_{name}"] = _psnr(rendered_rgb, real_rgb, mask)
     px = np.clip(np.floor(uv_M2).astype(int), 0, [w - 1, h - 1]).reshape(-1, 2)
