@@ -27,7 +27,6 @@ import json
 import time
 
 import luigi
-import numpy as np
 
 from bench.run import data_root_for, present, roots, scene_parser, table
 from nacr_core import classical, nerf, presets
@@ -85,9 +84,9 @@ def run(scene: str, preset: str, out, appearance=False, coverage=False) -> list[
             r["psnr_right_fitted_code"] = heldout.fitted_code_psnr(model, rgb, *pose)
         cover = heldout.psnr_by_coverage(model, *views, renders=renders) if coverage else []
     summary = {"scene": scene, "view": "all", **heldout.summary(per_view)}
-    for k in ("worst_1pct_share", "psnr_without_worst_1pct"):
-        summary[k] = float(np.mean([p[k] for p in per_view]))
-    for k in ("psnr_right_mean_code", "psnr_right_fitted_code") if appearance else ():
+    means = ["worst_1pct_share", "psnr_without_worst_1pct"]
+    means += ["psnr_right_mean_code", "psnr_right_fitted_code"] if appearance else []
+    for k in means:
         summary[k] = sum(r[k] for r in rows) / len(rows)
     return [*rows, summary, *({"scene": scene, **c} for c in cover)]
 
