@@ -560,9 +560,23 @@ def working_size(width: int, height: int, long_side: int) -> tuple[int, int]:
     return max(1, round(width * s)), max(1, round(height * s))
 
 
+def pinhole_K(frame: Frame) -> np.ndarray:
+    """The intrinsics of a frame's image as `load_image` gives it: the frame's own for a
+    pinhole camera; for a distorted one, those of its undistorted image, chosen so that every
+    pixel of it shows the photograph (OpenCV's optimal new camera matrix at alpha 0, the
+    same size). Undistorted at the same K, a border of pixels would map outside the
+    photograph and show black, which the NeRF would fit and the held-out figures count as
+    the scene."""
+    if frame.distortion is None:
+        return frame.K_33
+    dist = np.asarray(frame.distortion, dtype=np.float64)
+    size = (frame.width, frame.height)
+    return cv2.getOptimalNewCameraMatrix(frame.K_33, dist, size, 0, size)[0]
+
+
 def load_image(frame: Frame) -> np.ndarray:
-    """RGB uint8 image of a frame (`read_source_rgb`), undistorted (same K) when it has
-    distortion."""
+    """RGB uint8 image of a frame (`read_source_rgb`), undistorted to `pinhole_K` when it
+    has distortion."""
     rgb = read_source_rgb(frame.image_path)
     if rgb.shape[1] != frame.width or rgb.shape[0] != frame.height:
         raise SceneError(
@@ -572,7 +586,14 @@ def load_image(frame: Frame) -> np.ndarray:
     if frame.rotated_180:
         rgb = np.ascontiguousarray(rgb[::-1, ::-1])
     if frame.distortion is not None:
-        rgb = cv2.undistort(rgb, frame.K_33, np.asarray(frame.distortion, dtype=np.float64))
+        dist = np.asarray(frame.distortion, dtype=np.float64)
+        size = (frame.width, frame.height)
+        maps = cv2.initUndistortRectifyMap(
+            frame.K_33, dist, None, pinhole_K(frame), size, cv2.CV_32FC1
+        )
+        # alpha 0 leaves at most a fraction of a pixel of the border sampled from outside
+        # the photograph: its edge pixels stand in there
+        rgb = cv2.remap(rgb, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return rgb
 
 
@@ -580,7 +601,7 @@ def working_image(f: Frame, long_side: int) -> tuple[np.ndarray, np.ndarray]:
     """A frame's undistorted RGB at the working resolution and its intrinsics there."""
     rgb = load_image(f)
     w, h = working_size(f.width, f.height, long_side)
-    K = f.K_33.astype(np.float64).copy()
+    K = pinhole_K(f).astype(np.float64).copy()
     K[0] *= w / f.width  # pixel centres at +0.5: scaling maps edge to edge, so cx' = cx * s
     K[1] *= h / f.height
     return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA), K

@@ -1,5 +1,6 @@
 """Every reader on tiny fixtures with known poses, the real scenes, bad input, the demo."""
 
+import dataclasses
 import fcntl
 import json
 import subprocess
@@ -161,8 +162,9 @@ def test_two_formats_ingest_to_the_same_poses(tmp_path, roots):
 
 
 def test_distortion_is_removed_on_ingest(tmp_path):
-    """A distorted image of a point grid, once undistorted, shows the points where the pinhole
-    model projects them."""
+    """A distorted image of a dot, once undistorted, shows it where the undistorted image's
+    pinhole intrinsics project it, and a white photograph undistorts to white everywhere:
+    no border pixel is left without a source pixel."""
     dist = {"k1": -0.3, "k2": 0.08, "p1": 0.001, "p2": -0.001}
     write_transforms(tmp_path, poses(2), dist)
     # Draw a dot at a known undistorted location, but distorted, into image 0.
@@ -182,8 +184,19 @@ def test_distortion_is_removed_on_ingest(tmp_path):
     out = datasets.load_image(f).astype(float).sum(2)
     vv, uu = np.mgrid[:H, :W] + 0.5
     centroid = np.array([(out * uu).sum(), (out * vv).sum()]) / out.sum()
-    err = np.linalg.norm(centroid - [u0, v0])
+    K_new = datasets.pinhole_K(f)
+    expect = (K_new @ xn[0])[:2]
+    assert np.linalg.norm(expect - [u0, v0]) > 0.5  # the new intrinsics moved the dot
+    err = np.linalg.norm(centroid - expect)
     assert err < 0.3
+    white = np.full((H, W, 3), 255, np.uint8)
+    cv2.imwrite(str(tmp_path / "images/f001.png"), white)
+    g = [f for f in scene.frames if f.image_path.name == "f001.png"][0]
+    pincushion = dataclasses.replace(g, distortion=np.array([0.2, 0.0, 0.0, 0.0]))
+    for frame in (g, pincushion):
+        assert datasets.load_image(frame).min() == 255
+    # at the photograph's own K, a pincushion camera's border would be left black
+    assert cv2.undistort(white, K, pincushion.distortion).min() < 128
     raw = cv2.imread(str(f.image_path)).astype(float).sum(2)
     raw_c = np.array([(raw * uu).sum(), (raw * vv).sum()]) / raw.sum()
     assert np.linalg.norm(raw_c - [u0, v0]) > 3 * err  # the test would catch a no-op
@@ -313,6 +326,18 @@ def test_real_fox_axes_meet_in_front_of_every_camera():
     p = geo.centre_from_rays(axes, np.cross(centres, axes))
     for f in scene.frames:
         assert (p - f.centre_3) @ f.R_world_from_cam_33[:, 2] > 0
+
+
+def test_real_fox_frames_undistort_with_no_black_border():
+    """fox's lens is pincushion at its top and bottom edges: at its own K the undistorted
+    frame's outermost rows show no photograph (black); at `pinhole_K` every row does."""
+    f = datasets.load_scene(shared_scene("fox")).frames[0]
+    dist = np.asarray(f.distortion, dtype=np.float64)
+    grey = datasets.load_image(f).mean(-1)
+    own_K = cv2.undistort(datasets.read_source_rgb(f.image_path), f.K_33, dist).mean(-1)
+    assert own_K[0].max() < 8 and own_K[-1].mean() < 60  # the border the fix removes
+    rows, cols = grey.mean(1), grey.mean(0)
+    assert min(rows[0], rows[-1], cols[0], cols[-1]) > 0.5 * np.median(grey)
 
 
 def test_demo_is_deterministic_and_pixels_show_the_hit_surface(tmp_path):
