@@ -43,7 +43,15 @@ class IngestScene(ArtifactTask):
             for p in datasets.source_files(d)
             if datasets.is_image(p) and datasets.exif_orientation(p) != 1
         ]
-        return {"sources": datasets.fingerprint(d), **({"exif_ignored": exif} if exif else {})}
+        try:
+            frames = datasets.load_scene(d, query_every=self.config().query_every).frames
+        except datasets.SceneError:  # `build` refuses it, naming the problem
+            frames = []
+        return {
+            "sources": datasets.fingerprint(d),
+            **({"exif_ignored": exif} if exif else {}),
+            **undistortion_key(frames),
+        }
 
     def build(self, out_dir: Path) -> dict:
         cfg = self.config()
@@ -80,8 +88,8 @@ class IngestQueries(ArtifactTask):
         return presets.resolve(self.preset_name, "ingest", datasets.IngestConfig)
 
     def fingerprint(self) -> dict:
-        datasets.read_query_folder(Path(self.queries))  # a clear error before anything runs
-        return {"queries": datasets.fingerprint(Path(self.queries))}
+        qs = datasets.read_query_folder(Path(self.queries))  # a clear error before anything runs
+        return {"queries": datasets.fingerprint(Path(self.queries)), **undistortion_key(qs)}
 
     def build(self, out_dir: Path) -> dict:
         qs = datasets.read_query_folder(Path(self.queries))
@@ -93,3 +101,10 @@ class IngestQueries(ArtifactTask):
             "queries": len(qs),
             "exif_orientation_ignored": exif,
         }
+
+
+def undistortion_key(frames) -> dict:
+    """Distorted images key the version by how they are undistorted (`datasets.pinhole_K`):
+    undistorted at their own intrinsics they kept a black border, where pinhole images
+    were always read as stored, so theirs keep their versions."""
+    return {"undistortion": "pinhole_K"} if any(f.distortion is not None for f in frames) else {}

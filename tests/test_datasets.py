@@ -202,6 +202,18 @@ def test_distortion_is_removed_on_ingest(tmp_path):
     assert np.linalg.norm(raw_c - [u0, v0]) > 3 * err  # the test would catch a no-op
 
 
+def test_only_a_distorted_scene_keys_its_version_by_the_undistortion(roots):
+    """The undistortion to `pinhole_K` changed a distorted scene's images and nothing else:
+    its ingest re-keys, a pinhole scene's keeps its version."""
+    from tasks.ingest import IngestScene
+
+    data, _ = roots
+    write_transforms(data / "plain", poses(4))
+    write_transforms(data / "lens", poses(4), {"k1": 0.1, "k2": 0.0, "p1": 0.0, "p2": 0.0})
+    plain, lens = (IngestScene(scene=n).fingerprint() for n in ("plain", "lens"))
+    assert "undistortion" not in plain and lens["undistortion"] == "pinhole_K"
+
+
 def test_scene_name_lookup(tmp_path):
     (tmp_path / "wayspots_bears").mkdir()
     (tmp_path / "Chess").mkdir()
