@@ -424,6 +424,24 @@ def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop
     )
 
 
+def test_backdrop_weight_clears_floaters_that_only_the_backdrop_hides():
+    """The spheres on white with a learned background (learned white): density in front of
+    the backdrop costs no colour in the views that see it against white, and in held-out
+    views the rays that miss every sphere accumulated 0.27 opacity at this budget. Weighing
+    the opacity of the rays whose pixel shows the background's colour clears them, and the
+    spheres stay opaque."""
+    white = np.ones(3)
+    train, test = ring_views(16, background=white), ring_views(4, phase=0.3, background=white)
+    cfg = dataclasses.replace(SPHERE_NERF, learned_background=True, backdrop_weight=0.1)
+    model, _ = nerf.fit(train, cfg, seed=0)
+    assert opacity_outside_the_spheres(model, test) < 0.08
+    on = []
+    for K, R, c in zip(test.K, test.R_world_from_cam, test.centres):
+        hit = np.isfinite(sphere_depth(K, R, c, 32, 24))
+        on.append(model.render_image(K, R, c, 32, 24)[2][hit])
+    assert np.concatenate(on).mean() > 0.7
+
+
 def test_room_nerf_renders_held_out_views_above_a_psnr_floor():
     """The demo room's NeRF at the test budget (24 exact 64 x 48 views along a loop, 400
     steps) against the exact ray caster on 4 views between them: 18.4 dB on average when

@@ -97,6 +97,15 @@ class NerfConfig:
     """Weight of the appearance codes' spread (`SceneNerf.appearance_spread`: their mean
     squared distance from the mean code; 0: off), so that images differ in code only as far
     as their colours need and the mean code renders what they share."""
+    backdrop_weight: float = presets.option(0.0)
+    """In object-centric captures with a learned background only: weight of the mean
+    accumulated opacity of the colour rays whose pixel shows the background's colour (each
+    channel within `backdrop_tolerance`). Density there is seen against a backdrop it
+    matches and costs no colour, so it stays as floaters that other views see in front of
+    the object (0: off)."""
+    backdrop_tolerance: float = presets.option(0.03)
+    """How close to the background's colour a pixel must be (0-1 per channel) for
+    `backdrop_weight`."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

@@ -208,6 +208,13 @@ def fit(
             )
         if config.opacity_weight > 0:
             loss = loss + config.opacity_weight * out["acc"][:B].mean()
+        if config.backdrop_weight > 0 and model.background is not None:
+            bg = torch.sigmoid(model.background).detach()
+            backdrop = ((target - bg).abs().amax(-1) <= config.backdrop_tolerance).float()
+            # rising over the first half of the fit: at full weight from the start it emptied
+            # the test spheres' field before their colours had made them opaque
+            ramp = min(1.0, 2 * step / config.steps)
+            loss = loss + ramp * config.backdrop_weight * (out["acc"][:B] * backdrop).mean()
         if config.grid_decay > 0:
             loss = loss + config.grid_decay * model.grid_decay()
         if config.appearance_spread > 0:
