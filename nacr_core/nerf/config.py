@@ -102,7 +102,7 @@ class NerfConfig:
     accumulated opacity of the colour rays whose pixel shows the background's colour (each
     channel within `backdrop_tolerance`). Density there is seen against a backdrop it
     matches and costs no colour, so it stays as floaters that other views see in front of
-    the object (0: off)."""
+    the object. The weight rises from 0 over the first half of the fit (0: off)."""
     backdrop_tolerance: float = presets.option(0.03)
     """How close to the background's colour a pixel must be (0-1 per channel) for
     `backdrop_weight`."""
