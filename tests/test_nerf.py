@@ -384,13 +384,14 @@ def test_masked_render_matches_the_full_render_on_the_mask(sphere_nerf):
     assert np.isnan(none[1]).all() and not none[2].any()
 
 
-def opacity_outside_the_spheres(model, views) -> float:
-    """Mean accumulated opacity of the rays of `views` (32 x 24) that miss every sphere."""
-    outside = []
+def sphere_opacity(model, views, on: bool) -> float:
+    """Mean accumulated opacity of the rays of `views` (32 x 24) that hit a sphere (`on`)
+    or that miss every sphere."""
+    picked = []
     for K, R, c in zip(views.K, views.R_world_from_cam, views.centres):
         _, _, acc = model.render_image(K, R, c, 32, 24)
-        outside.append(acc[~np.isfinite(sphere_depth(K, R, c, 32, 24))])
-    return float(np.concatenate(outside).mean())
+        picked.append(acc[np.isfinite(sphere_depth(K, R, c, 32, 24)) == on])
+    return float(np.concatenate(picked).mean())
 
 
 def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
@@ -401,7 +402,7 @@ def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
     train, test = ring_views(16, background=black), ring_views(4, phase=0.3, background=black)
     cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01)
     model, _ = nerf.fit(train, cfg, seed=0)
-    assert opacity_outside_the_spheres(model, test) < 0.1
+    assert sphere_opacity(model, test, on=False) < 0.1
 
 
 def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop(tmp_path):
@@ -415,7 +416,7 @@ def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop
     cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01, learned_background=True)
     model, _ = nerf.fit(train, cfg, seed=0)
     np.testing.assert_allclose(torch.sigmoid(model.background).detach().numpy(), 1, atol=0.02)
-    assert opacity_outside_the_spheres(model, test) < 0.15
+    assert sphere_opacity(model, test, on=False) < 0.15
     model.save(tmp_path / "nerf.pt")  # the colour is part of the saved model
     again = nerf.SceneNerf.load(tmp_path / "nerf.pt")
     K, R, c = test.K[0], test.R_world_from_cam[0], test.centres[0]
@@ -434,12 +435,8 @@ def test_backdrop_weight_clears_floaters_that_only_the_backdrop_hides():
     train, test = ring_views(16, background=white), ring_views(4, phase=0.3, background=white)
     cfg = dataclasses.replace(SPHERE_NERF, learned_background=True, backdrop_weight=0.1)
     model, _ = nerf.fit(train, cfg, seed=0)
-    assert opacity_outside_the_spheres(model, test) < 0.08
-    on = []
-    for K, R, c in zip(test.K, test.R_world_from_cam, test.centres):
-        hit = np.isfinite(sphere_depth(K, R, c, 32, 24))
-        on.append(model.render_image(K, R, c, 32, 24)[2][hit])
-    assert np.concatenate(on).mean() > 0.7
+    assert sphere_opacity(model, test, on=False) < 0.08
+    assert sphere_opacity(model, test, on=True) > 0.7
 
 
 def test_room_nerf_renders_held_out_views_above_a_psnr_floor():
