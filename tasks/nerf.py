@@ -121,6 +121,7 @@ def fit_scene(
         normalised=(centre, scale),
         sparse_depth=sparse,
         checkpoint=checkpoint,
+        bound=nerf.content_bound(content, centre, scale, kind, cfg),
     )
     # held-out views: PSNR by region, and depth at the triangulated points they see
     held = heldout.summary(
@@ -135,6 +136,7 @@ def fit_scene(
         "train_psnr": last(rows, "train_psnr"),
         "steps": cfg.steps,
         "normalisation": kind,
+        "bound": float(model.bound),
         "content_points": len(content),
         "depth_keypoints": len(sparse[0]),
         "keypoint_depth_err_rel": nerf.keypoint_depth_error(model, views.sampler(), sparse),

@@ -323,6 +323,52 @@ def test_save_load_renders_identically(tmp_path):
     assert float(back.scale) == pytest.approx(0.5)
 
 
+def test_bound_leaves_no_density_beyond_it_and_survives_a_reload(tmp_path):
+    """With a bound of 0.5 about the normalised origin the field's density is the unbounded
+    model's inside it and 0 beyond; a ray that stays beyond it renders nothing, in the field
+    or the proposals, while one through the origin is opaque; the saved model keeps its
+    bound."""
+    torch.manual_seed(0)
+    model = nerf.SceneNerf(SPHERE_NERF, 1).eval()
+    with torch.no_grad():  # dense everywhere
+        model.density_mlp[-1].bias[0] = 5.0
+        for p in model.proposals:
+            p.mlp[-1].bias.fill_(5.0)
+    x = torch.tensor([[[0.3, 0.0, 0.0], [0.0, 0.8, 0.0]]])
+    d = torch.tensor([[1.0, 0.0, 0.0]])
+    app = model.appearance_codes(None, 1)
+    beyond, through = torch.tensor([[-2.0, 0.8, 0.0]]), torch.tensor([[-2.0, 0.0, 0.0]])
+    with torch.no_grad():
+        free = model.field(x, d, app)[0]
+        model.set_bound(0.5)
+        bounded = model.field(x, d, app)[0]
+        assert float(bounded[0, 0]) == float(free[0, 0]) > 0 and float(bounded[0, 1]) == 0
+        assert all(float(w.sum()) == 0 for w in model.sample(beyond, d, jitter=False)[3])
+        assert float(model.render(beyond, d)[2]) == 0
+        assert float(model.render(through, d)[2]) > 0.5
+    model.save(tmp_path / "n.pt")
+    back = nerf.SceneNerf.load(tmp_path / "n.pt")
+    assert float(back.bound) == 0.5
+    with torch.no_grad():
+        assert float(back.render(beyond, d)[2]) == 0
+
+
+def test_content_bound_is_the_setting_times_the_contents_99th_percentile_radius():
+    """995 points 0.2 from the centre and 5 strays 5 away: the 99th percentile is 0.2, 0.6 in
+    normalised units at scale 3, and a setting of 1.5 bounds at 0.9; a scene-centric capture,
+    the setting at 0 or too few points leave the field unbounded."""
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(1000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    centre = np.array([1.0, -2.0, 0.5])
+    pts = centre + u * np.r_[np.full(995, 0.2), np.full(5, 5.0)][:, None]
+    cfg = dataclasses.replace(nerf.NerfConfig(), object_bound=1.5)
+    assert nerf.content_bound(pts, centre, 3.0, "object", cfg) == pytest.approx(0.9)
+    assert nerf.content_bound(pts, centre, 3.0, "scene", cfg) == 0
+    assert nerf.content_bound(pts, centre, 3.0, "object", nerf.NerfConfig()) == 0
+    assert nerf.content_bound(pts[:99], centre, 3.0, "object", cfg) == 0
+
+
 def test_normalisation_object_and_scene_centric():
     """A ring of cameras of radius 1 around content: a compact object (radius 0.1, off the
     ring's axis) is object-centric (its median to the origin, cameras to radius 1.5); content

@@ -10,7 +10,15 @@ and receive world-frame rays and depths only.
 
 from .config import NerfConfig
 from .encoding import HashEncoding, contract, sh_encoding
-from .fit import RaySampler, TrainingViews, fit, keypoint_depth_error, normalisation, psnr
+from .fit import (
+    RaySampler,
+    TrainingViews,
+    content_bound,
+    fit,
+    keypoint_depth_error,
+    normalisation,
+    psnr,
+)
 from .model import ProposalNet, SceneNerf
 from .sampling import depth_loss, distortion_loss, interlevel_loss, median_depth, volume_weights
 
@@ -21,6 +29,7 @@ __all__ = [
     "sh_encoding",
     "RaySampler",
     "TrainingViews",
+    "content_bound",
     "fit",
     "keypoint_depth_error",
     "normalisation",

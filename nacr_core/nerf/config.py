@@ -106,6 +106,12 @@ class NerfConfig:
     backdrop_tolerance: float = presets.option(0.03)
     """How close to the background's colour a pixel must be (0-1 per channel) for
     `backdrop_weight`."""
+    object_bound: float = presets.option(0.0)
+    """In object-centric captures only: the field and the proposals have no density beyond
+    this many times the content's radius (the 99th percentile of the triangulated points'
+    distances from the origin, which `normalisation` puts at their median). What lies
+    beyond is the backdrop, which the background colour (or black) shows; a floater between
+    a camera and the object then has nowhere to sit (0: unbounded)."""
     depth_min_angle_deg: float = 2.0
     """Triangulated points seen with less baseline than this do not supervise depth."""
 

@@ -44,6 +44,19 @@ def normalisation(
     return centre, config.camera_radius / max(radius, 1e-6), "scene"
 
 
+def content_bound(content_N3, centre_3, scale: float, kind: str, config: NerfConfig) -> float:
+    """The radius about the normalised origin beyond which an object-centric NeRF has no
+    density: `config.object_bound` times the 99th percentile of the content points'
+    normalised distances. 0 (unbounded) for a scene-centric capture, without the setting, or
+    with fewer than 100 points (as `normalisation` needs)."""
+    if kind != "object" or config.object_bound <= 0 or content_N3 is None:
+        return 0.0
+    if len(content_N3) < 100:
+        return 0.0
+    r = np.linalg.norm((np.asarray(content_N3) - centre_3) * scale, axis=1)
+    return float(config.object_bound * np.percentile(r, 99))
+
+
 # ----------------------------------------------------------------------------- fitting
 @dataclass
 class TrainingViews:
@@ -142,18 +155,21 @@ def fit(
     normalised: tuple[np.ndarray, float] | None = None,
     sparse_depth: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     checkpoint: Path | None = None,
+    bound: float = 0.0,
 ) -> tuple[SceneNerf, list[dict]]:
     """Fit a SceneNerf to the training views (`normalised`: (centre, scale) from
     `normalisation`; default: the cameras' rule). `sparse_depth`: (view index (M,), keypoint
     uv (M, 2), world distance along the unit ray (M,)) of triangulated keypoints, fitted with
     `depth_loss` at `config.depth_weight`. `checkpoint`: a file the fit saves itself to every
-    `checkpoint.interval` steps and resumes from, to the same weights. Returns the model and
-    log rows (step, seconds, metric, value)."""
+    `checkpoint.interval` steps and resumes from, to the same weights. `bound`: the
+    normalised radius beyond which the field has no density (`content_bound`; 0: none).
+    Returns the model and log rows (step, seconds, metric, value)."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
     torch.manual_seed(seed)
     centre, scale = normalised or normalisation(np.array(train.centres), config)[:2]
     (progress or log.info)(f"nerf: normalisation scale {scale:.4g}")
     model = SceneNerf(config, len(train.images), centre, scale).to(device)
+    model.set_bound(bound)
     if model.background is not None:
         with torch.no_grad():
             model.background.copy_(torch.logit(border_colour(train.images), eps=1e-3))

@@ -51,6 +51,9 @@ class SceneNerf(nn.Module):
         self.config = c
         self.register_buffer("centre", torch.tensor(centre_3, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale)))
+        # radius in normalised space beyond which there is no density (`set_bound`; 0: none)
+        self.register_buffer("bound", torch.tensor(0.0))
+        self._bounded = False
         self.enc = HashEncoding(
             c.levels, c.features_per_level, c.log2_table_size, c.base_resolution, c.max_resolution
         )
@@ -72,6 +75,18 @@ class SceneNerf(nn.Module):
                 for r in c.proposal_max_resolution
             ]
         )
+
+    def set_bound(self, radius: float) -> None:
+        """No density beyond `radius` of the normalised origin (0: unbounded)."""
+        self.bound.fill_(float(radius))
+        self._bounded = float(radius) > 0
+
+    def _inside(self, density, x):
+        """`density` where the normalised points `x` (same leading shape, then 3) lie within
+        the bound, 0 beyond it."""
+        if not self._bounded:
+            return density
+        return density * (x.norm(dim=-1) <= self.bound).to(density.dtype)
 
     def grid_decay(self) -> torch.Tensor:
         """`HashEncoding.decay` of the field's grid and the proposals' grids together."""
@@ -103,7 +118,7 @@ class SceneNerf(nn.Module):
         app]; the direction and appearance terms are per ray, computed once and broadcast."""
         R, S = x_RS3.shape[:2]
         h = self.density_mlp(self.enc(_to_unit_cube(x_RS3.reshape(-1, 3))))
-        density = F.softplus(h[:, 0] - 1.0).reshape(R, S)
+        density = self._inside(F.softplus(h[:, 0] - 1.0).reshape(R, S), x_RS3)
         first, g = self.colour_mlp[0], self.config.geo_features
         per_ray = F.linear(
             torch.cat([sh_encoding(d_R3)[:, : self.sh_values], app_RA], -1),
@@ -135,7 +150,7 @@ class SceneNerf(nn.Module):
             t = spacing_to_t(s)
             mid = ((t[..., 1:] + t[..., :-1]) / 2).detach()
             x = o_R3[:, None] + mid[..., None] * d_R3[:, None]
-            dens = net(x.reshape(-1, 3)).reshape(R, -1)
+            dens = self._inside(net(x.reshape(-1, 3)).reshape(R, -1), x)
             w = volume_weights(dens, t)
             s_props.append(s)
             w_props.append(w)
@@ -231,4 +246,5 @@ class SceneNerf(nn.Module):
         cfg = NerfConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = cls(cfg, blob["num_images"])
         model.load_state_dict(blob["state"])
+        model.set_bound(float(model.bound))
         return model.to(device).eval()
