@@ -327,7 +327,7 @@ def test_bound_leaves_no_density_beyond_it_and_survives_a_reload(tmp_path):
     """With a bound of 0.5 about the normalised origin the field's density is the unbounded
     model's inside it and 0 beyond; a ray that stays beyond it renders nothing, in the field
     or the proposals, while one through the origin is opaque; the saved model keeps its
-    bound."""
+    bound, and one saved without a bound loads unbounded."""
     torch.manual_seed(0)
     model = nerf.SceneNerf(SPHERE_NERF, 1).eval()
     with torch.no_grad():  # dense everywhere
@@ -351,6 +351,11 @@ def test_bound_leaves_no_density_beyond_it_and_survives_a_reload(tmp_path):
     assert float(back.bound) == 0.5
     with torch.no_grad():
         assert float(back.render(beyond, d)[2]) == 0
+    blob = torch.load(tmp_path / "n.pt", weights_only=True)
+    del blob["state"]["bound"]  # as saved before the bound existed: unbounded
+    torch.save(blob, tmp_path / "old.pt")
+    with torch.no_grad():
+        assert float(nerf.SceneNerf.load(tmp_path / "old.pt").render(beyond, d)[2]) > 0.5
 
 
 def test_content_bound_is_the_setting_times_the_contents_99th_percentile_radius():

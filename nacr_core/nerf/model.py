@@ -245,6 +245,7 @@ class SceneNerf(nn.Module):
         cfg = blob["config"]
         cfg = NerfConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = cls(cfg, blob["num_images"])
-        model.load_state_dict(blob["state"])
+        # a model saved before the bound existed is unbounded
+        model.load_state_dict({"bound": torch.tensor(0.0), **blob["state"]})
         model.set_bound(float(model.bound))
         return model.to(device).eval()
