@@ -26,11 +26,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         "ingest": {"long_side": 128, "nerf_long_side": 384},
         "demo": {"width": 192, "height": 144},
         # a third of each step's rays on triangulated keypoints, at full weight: NPR lifts
-        # exactly such keypoints with this depth (Sparse depth); a small opacity weight, a
-        # learned background colour and no density beyond twice the content's radius clear
-        # floaters in front of an object's plain backdrop, and the appearance codes are held
-        # near their mean, which held-out views render with (Held-out NeRF error); past 320
-        # mapping images the steps grow with their square root (Scaling)
+        # exactly such keypoints with this depth (Sparse depth); a small opacity weight and
+        # a learned background colour clear floaters in front of an object's plain backdrop,
+        # and the appearance codes are held near their mean, which held-out views render
+        # with (Held-out NeRF error); past 320 mapping images the steps grow with their
+        # square root (Scaling)
         "nerf": {
             "steps": 2500,
             "steps_frames": 320,
@@ -39,7 +39,6 @@ PRESETS: dict[str, dict[str, dict]] = {
             "depth_weight": 1.0,
             "opacity_weight": 0.003,
             "learned_background": True,
-            "object_bound": 2.0,
             "appearance_spread": 0.003,
         },
         # novel views between neighbouring mapping poses, not turned away from the capture

@@ -363,7 +363,7 @@ def test_progress_lines_give_the_time_left_at_the_rate_so_far(monkeypatch):
 PRESET_SETTINGS = {
     "cpu": {
         "IngestScene": "3c6cf68468af",
-        "FitNerf": "a915a2b95dca",
+        "FitNerf": "871efb50d950",
         "BuildAnchorIndex": "367600f60e05",
         "RenderViews": "9b9f8f048adf",
         "FilterViews": "11bddc8522aa",
