@@ -96,8 +96,8 @@ def fit_scene(
     checkpoint: Path | None = None,
 ):
     """FitNerf's work on an ingested scene: the NeRF fitted to its mapping images with `cfg`
-    (the normalisation, its backdrop settings and its step count follow from the scene), and
-    the held-out figures FitNerf reports. (model, training log rows, figures)."""
+    (the normalisation, its backdrop settings, its bound and its step count follow from the
+    scene), and the held-out figures FitNerf reports. (model, training log rows, figures)."""
     train, test = fs.select("train"), fs.select("test")
     # the images mapped from a file in `scratch`, not held in memory
     views, held_out = training_views(fs, train, scratch), training_views(fs, test, scratch)

@@ -352,7 +352,7 @@ def test_bound_leaves_no_density_beyond_it_and_survives_a_reload(tmp_path):
     with torch.no_grad():
         assert float(back.render(beyond, d)[2]) == 0
     blob = torch.load(tmp_path / "n.pt", weights_only=True)
-    del blob["state"]["bound"]  # as saved before the bound existed: unbounded
+    del blob["bound"]  # as saved before the bound existed: unbounded
     torch.save(blob, tmp_path / "old.pt")
     with torch.no_grad():
         assert float(nerf.SceneNerf.load(tmp_path / "old.pt").render(beyond, d)[2]) > 0.5

@@ -51,8 +51,9 @@ class SceneNerf(nn.Module):
         self.config = c
         self.register_buffer("centre", torch.tensor(centre_3, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale)))
-        # radius in normalised space beyond which there is no density (`set_bound`; 0: none)
-        self.register_buffer("bound", torch.tensor(0.0))
+        # radius in normalised space beyond which there is no density (`set_bound`; 0: none);
+        # `save` stores it beside the state, which training checkpoints share with older maps
+        self.register_buffer("bound", torch.tensor(0.0), persistent=False)
         self._bounded = False
         self.enc = HashEncoding(
             c.levels, c.features_per_level, c.log2_table_size, c.base_resolution, c.max_resolution
@@ -234,6 +235,7 @@ class SceneNerf(nn.Module):
             {
                 "config": asdict(self.config),
                 "num_images": self.appearance.num_embeddings,
+                "bound": float(self.bound),
                 "state": self.state_dict(),
             },
             path,
@@ -245,7 +247,6 @@ class SceneNerf(nn.Module):
         cfg = blob["config"]
         cfg = NerfConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = cls(cfg, blob["num_images"])
-        # a model saved before the bound existed is unbounded
-        model.load_state_dict({"bound": torch.tensor(0.0), **blob["state"]})
-        model.set_bound(float(model.bound))
+        model.load_state_dict(blob["state"])
+        model.set_bound(blob.get("bound", 0.0))  # saved before the bound existed: unbounded
         return model.to(device).eval()
