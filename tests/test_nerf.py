@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from room import AnalyticRenderer
-from spheres import SPHERE_NERF, ring_views, sphere_depth
+from spheres import SPHERE_NERF, SPHERES, ring_views, sphere_depth
 
 from nacr_core import demo, nerf
 from nacr_core import geometry as geo
@@ -487,6 +487,25 @@ def test_backdrop_weight_clears_floaters_that_only_the_backdrop_hides():
     cfg = dataclasses.replace(SPHERE_NERF, learned_background=True, backdrop_weight=0.1)
     model, _ = nerf.fit(train, cfg, seed=0)
     assert sphere_opacity(model, test, on=False) < 0.08
+    assert sphere_opacity(model, test, on=True) > 0.7
+
+
+def test_object_bound_clears_floaters_around_an_object_on_a_white_backdrop():
+    """The spheres on white with a learned background and no opacity term: in held-out views
+    the rays that miss every sphere accumulated 0.27 opacity at this budget. With no density
+    beyond 1.25 times the spheres' radius (`content_bound` of points on their surfaces) they
+    accumulate little, and the spheres stay opaque."""
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(300, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    surface = np.concatenate([np.asarray(c) + r * u for c, r, _ in SPHERES])
+    white = np.ones(3)
+    train, test = ring_views(16, background=white), ring_views(4, phase=0.3, background=white)
+    cfg = dataclasses.replace(SPHERE_NERF, learned_background=True, object_bound=1.25)
+    centre, scale, _ = nerf.normalisation(np.array(train.centres), cfg)
+    bound = nerf.content_bound(surface, centre, scale, "object", cfg)
+    model, _ = nerf.fit(train, cfg, seed=0, bound=bound)
+    assert sphere_opacity(model, test, on=False) < 0.1
     assert sphere_opacity(model, test, on=True) > 0.7
 
 
