@@ -136,7 +136,7 @@ def fit_scene(
         "train_psnr": last(rows, "train_psnr"),
         "steps": cfg.steps,
         "normalisation": kind,
-        "bound": float(model.bound),
+        "bound": model.bound,
         "content_points": len(content),
         "depth_keypoints": len(sparse[0]),
         "keypoint_depth_err_rel": nerf.keypoint_depth_error(model, views.sampler(), sparse),

@@ -340,7 +340,7 @@ def test_bound_leaves_no_density_beyond_it_and_survives_a_reload(tmp_path):
     beyond, through = torch.tensor([[-2.0, 0.8, 0.0]]), torch.tensor([[-2.0, 0.0, 0.0]])
     with torch.no_grad():
         free = model.field(x, d, app)[0]
-        model.set_bound(0.5)
+        model.bound = 0.5
         bounded = model.field(x, d, app)[0]
         assert float(bounded[0, 0]) == float(free[0, 0]) > 0 and float(bounded[0, 1]) == 0
         assert all(float(w.sum()) == 0 for w in model.sample(beyond, d, jitter=False)[3])

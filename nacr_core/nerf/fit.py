@@ -49,9 +49,7 @@ def content_bound(content_N3, centre_3, scale: float, kind: str, config: NerfCon
     density: `config.object_bound` times the 99th percentile of the content points'
     normalised distances. 0 (unbounded) for a scene-centric capture, without the setting, or
     with fewer than 100 points (as `normalisation` needs)."""
-    if kind != "object" or config.object_bound <= 0 or content_N3 is None:
-        return 0.0
-    if len(content_N3) < 100:
+    if kind != "object" or config.object_bound <= 0 or content_N3 is None or len(content_N3) < 100:
         return 0.0
     r = np.linalg.norm((np.asarray(content_N3) - centre_3) * scale, axis=1)
     return float(config.object_bound * np.percentile(r, 99))
@@ -169,7 +167,7 @@ def fit(
     centre, scale = normalised or normalisation(np.array(train.centres), config)[:2]
     (progress or log.info)(f"nerf: normalisation scale {scale:.4g}")
     model = SceneNerf(config, len(train.images), centre, scale).to(device)
-    model.set_bound(bound)
+    model.bound = float(bound)
     if model.background is not None:
         with torch.no_grad():
             model.background.copy_(torch.logit(border_colour(train.images), eps=1e-3))

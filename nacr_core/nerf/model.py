@@ -51,10 +51,9 @@ class SceneNerf(nn.Module):
         self.config = c
         self.register_buffer("centre", torch.tensor(centre_3, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale)))
-        # radius in normalised space beyond which there is no density (`set_bound`; 0: none);
-        # `save` stores it beside the state, which training checkpoints share with older maps
-        self.register_buffer("bound", torch.tensor(0.0), persistent=False)
-        self._bounded = False
+        # radius in normalised space beyond which there is no density (0: none); `save`
+        # stores it beside the state, which training checkpoints share with older maps
+        self.bound = 0.0
         self.enc = HashEncoding(
             c.levels, c.features_per_level, c.log2_table_size, c.base_resolution, c.max_resolution
         )
@@ -77,15 +76,10 @@ class SceneNerf(nn.Module):
             ]
         )
 
-    def set_bound(self, radius: float) -> None:
-        """No density beyond `radius` of the normalised origin (0: unbounded)."""
-        self.bound.fill_(float(radius))
-        self._bounded = float(radius) > 0
-
     def _inside(self, density, x):
         """`density` where the normalised points `x` (same leading shape, then 3) lie within
         the bound, 0 beyond it."""
-        if not self._bounded:
+        if self.bound <= 0:
             return density
         return density * (x.norm(dim=-1) <= self.bound).to(density.dtype)
 
@@ -235,7 +229,7 @@ class SceneNerf(nn.Module):
             {
                 "config": asdict(self.config),
                 "num_images": self.appearance.num_embeddings,
-                "bound": float(self.bound),
+                "bound": self.bound,
                 "state": self.state_dict(),
             },
             path,
@@ -248,5 +242,5 @@ class SceneNerf(nn.Module):
         cfg = NerfConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         model = cls(cfg, blob["num_images"])
         model.load_state_dict(blob["state"])
-        model.set_bound(blob.get("bound", 0.0))  # saved before the bound existed: unbounded
+        model.bound = float(blob.get("bound", 0.0))  # saved before the bound: unbounded
         return model.to(device).eval()
