@@ -446,14 +446,17 @@ def sphere_opacity(model, views, on: bool) -> float:
 
 
 def test_opacity_weight_clears_floaters_around_an_object_on_a_black_backdrop():
-    """The spheres on black, fitted with the opacity weight: in held-out views the rays that
-    miss every sphere accumulate almost no opacity. Without the weight they accumulated 0.96
-    at this budget (docs/EXPERIMENTS.md: Held-out NeRF error)."""
+    """The spheres on black, fitted with the preset's opacity weight: in held-out views the
+    rays that miss every sphere accumulate little opacity (0.96 without the weight at this
+    budget), and the rays that hit one keep more than they do. On black the fit is poor at
+    this budget (train PSNR about 14 dB) and the spheres are not opaque; at 0.01 the weight
+    empties the whole field, spheres included (docs/EXPERIMENTS.md: Held-out NeRF error)."""
     black = np.zeros(3)
     train, test = ring_views(16, background=black), ring_views(4, phase=0.3, background=black)
-    cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.01)
+    cfg = dataclasses.replace(SPHERE_NERF, opacity_weight=0.003)
     model, _ = nerf.fit(train, cfg, seed=0)
-    assert sphere_opacity(model, test, on=False) < 0.1
+    assert sphere_opacity(model, test, on=False) < 0.35
+    assert sphere_opacity(model, test, on=True) > 0.3
 
 
 def test_learned_background_clears_floaters_around_an_object_on_a_white_backdrop(tmp_path):
