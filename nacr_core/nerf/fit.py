@@ -21,6 +21,10 @@ from .sampling import depth_loss, distortion_loss, interlevel_loss
 
 log = logging.getLogger("nacr")
 
+MIN_CONTENT_POINTS = 100
+"""Triangulated points below which neither the object-centric normalisation nor the content
+bound trusts their spread."""
+
 
 def normalisation(
     centres_N3: np.ndarray, config: NerfConfig, content_N3: np.ndarray | None = None
@@ -33,7 +37,8 @@ def normalisation(
     temple_ring): the content's median goes to the origin and the cameras to that radius, so
     the object spans the grid's fine cells instead of a few. Otherwise (rooms, the fox) the
     camera centroid goes to the origin with the cameras within `camera_radius`."""
-    if config.object_camera_radius > 0 and content_N3 is not None and len(content_N3) >= 100:
+    enough = content_N3 is not None and len(content_N3) >= MIN_CONTENT_POINTS
+    if config.object_camera_radius > 0 and enough:
         m = np.median(content_N3, axis=0)
         r90 = np.percentile(np.linalg.norm(content_N3 - m, axis=1), 90)
         cams = np.linalg.norm(centres_N3 - m, axis=1).max()
@@ -48,8 +53,9 @@ def content_bound(content_N3, centre_3, scale: float, kind: str, config: NerfCon
     """The radius about the normalised origin beyond which an object-centric NeRF has no
     density: `config.object_bound` times the 99th percentile of the content points'
     normalised distances. 0 (unbounded) for a scene-centric capture, without the setting, or
-    with fewer than 100 points (as `normalisation` needs)."""
-    if kind != "object" or config.object_bound <= 0 or content_N3 is None or len(content_N3) < 100:
+    with fewer than `MIN_CONTENT_POINTS` points (as `normalisation` needs)."""
+    few = content_N3 is None or len(content_N3) < MIN_CONTENT_POINTS
+    if kind != "object" or config.object_bound <= 0 or few:
         return 0.0
     r = np.linalg.norm((np.asarray(content_N3) - centre_3) * scale, axis=1)
     return float(config.object_bound * np.percentile(r, 99))
