@@ -171,7 +171,8 @@ def at_nerf_resolution(stage1, fs, real, syn):
         for j, code in enumerate(codes.to_pylist()):
             hj, wj = syn.images[j].shape[:2]
             size = round(wj * S[0, 0]), round(hj * S[1, 1])
-            yield novel_views.render_view(nerf_model, K[j], syn.R[j], syn.centres[j], *size, code)
+            pose = K[j], syn.R[j], syn.centres[j]
+            yield novel_views.render_view(nerf_model, *pose, *size, code)[0]
 
     return real, training.TrainingImages(ImageStack.write(rendered()), K, syn.R, syn.centres)
 

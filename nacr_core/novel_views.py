@@ -15,6 +15,7 @@ import logging
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 import torch
 
@@ -115,7 +116,8 @@ def sample_appearance(
 
 class View(NamedTuple):
     """A rendered novel view: the mapping frame it comes from (`source`), its intrinsics,
-    pose (world from camera, centre), appearance code and image (RGB uint8)."""
+    pose (world from camera, centre), appearance code, image (RGB uint8) and, where rendered
+    with it, its `surface_depth`."""
 
     source: int
     K: np.ndarray
@@ -123,6 +125,7 @@ class View(NamedTuple):
     centre: np.ndarray
     code: np.ndarray
     rgb: np.ndarray
+    depth: np.ndarray | None = None
 
 
 def render_candidates(
@@ -150,15 +153,17 @@ def render_candidates(
             i, R, c = sample_pose(rng, R_N33, centres_N3, b)
         code = sample_appearance(rng, emb, config)
         w, h = (int(x) for x in sizes_N2[i])
-        yield View(i, K_N33[i], R, c, code, render_view(model, K_N33[i], R, c, w, h, code))
+        yield View(i, K_N33[i], R, c, code, *render_view(model, K_N33[i], R, c, w, h, code))
 
 
-def render_view(model, K_33, R_33, centre_3, width: int, height: int, code) -> np.ndarray:
-    """The NeRF's image at a pose with an appearance code, RGB uint8 (H, W, 3)."""
-    code = torch.as_tensor(code, dtype=torch.float32)
+def render_view(model, K_33, R_33, centre_3, width: int, height: int, code):
+    """The NeRF's image at a pose with an appearance code, RGB uint8 (H, W, 3), and its
+    `surface_depth` (H, W)."""
+    code = None if code is None else torch.as_tensor(code, dtype=torch.float32)
     with torch.no_grad():
-        rgb = model.render_image(K_33, R_33, centre_3, width, height, code)[0]
-    return (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+        rgb, depth, acc = model.render_image(K_33, R_33, centre_3, width, height, code)
+    rgb = (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
+    return rgb, np.where(acc > 0.5, depth, np.inf).astype(np.float32)
 
 
 def effective_threshold(config: QualityConfig, real_scores: list[float]) -> float:
@@ -167,3 +172,48 @@ def effective_threshold(config: QualityConfig, real_scores: list[float]) -> floa
     if config.adapt_to_real and real_scores:
         return float(max(config.threshold, np.quantile(real_scores, 0.9)))
     return config.threshold
+
+
+def surface_depth(model, K_33, R_33, centre_3, width: int, height: int) -> np.ndarray:
+    """The NeRF's depth along each pixel's unit ray (H, W), inf where the ray's opacity is at
+    most one half (it shows the background). Depth does not depend on the appearance code."""
+    return render_view(model, K_33, R_33, centre_3, width, height, None)[1]
+
+
+def see_through(
+    depth_HW,
+    K_33,
+    R_33,
+    centre_3,
+    source_depth_HW,
+    Ks_33,
+    Rs_33,
+    source_centre_3,
+    tolerance: float = 0.1,
+    margin: int = 2,
+) -> float:
+    """Share of a source view's surface points that a view sees through: of the source's
+    opaque pixels at least `margin` px inside its silhouette (edge pixels move across it by
+    rounding), lifted by `source_depth_HW` and projected into the view, those whose pixel
+    there has no surface within `tolerance` of their distance or nearer. A point hidden
+    behind a nearer surface is not seen through; one in front of the view's own surface (or
+    with none) is: the view shows a hole where the source shows a surface. 0 where no such
+    point lands in the view. Depths as `surface_depth` gives them."""
+    hs, ws = source_depth_HW.shape
+    inner = np.isfinite(source_depth_HW).astype(np.uint8)
+    if margin:
+        inner = cv2.erode(inner, np.ones((2 * margin + 1,) * 2, np.uint8))
+    o, d = geo.pixel_rays(Ks_33, Rs_33, source_centre_3, ws, hs)
+    keep = inner.ravel() > 0
+    X = o[keep] + d[keep] * source_depth_HW.ravel()[keep, None]
+    P = geo.projection_matrix(K_33, R_33, centre_3)
+    x = X @ P[:, :3].T + P[:, 3]
+    h, w = depth_HW.shape
+    front = x[:, 2] > 1e-9
+    uv = x[front, :2] / x[front, 2:]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    if not inside.any():
+        return 0.0
+    u, v = uv[inside].astype(int).T
+    dist = np.linalg.norm(X[front][inside] - np.asarray(centre_3), axis=1)
+    return float(np.mean(depth_HW[v, u] > dist * (1 + tolerance)))

@@ -31,6 +31,11 @@ class QualityConfig:
     adapt_to_real: bool = True
     """Raise the threshold to the 90th percentile of the scene's real mapping images' scores
     (dark-background scenes such as temple_ring score above 50 even as real photos)."""
+    max_see_through: float = 0.01
+    """Views that see through more than this share of their nearest mapping view's surface
+    points (`novel_views.see_through`, both as the NeRF renders them) are rejected and
+    resampled too: holes where the proposal samplers miss a surface from a new pose, which
+    BRISQUE does not see. 1 turns the test off."""
 
 
 def model_dir() -> Path:

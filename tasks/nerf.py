@@ -184,14 +184,18 @@ class _NovelViewTask(NovelViewParams, ArtifactTask):
             cfg = dataclasses.replace(cfg, synthetic_proportion=self.synthetic_proportion)
         return cfg
 
-    def candidates(self, count: int, rng):
-        # FilterViews asks for one view per rejected slot: load the frames and NeRF once.
+    def inputs(self):
+        """The ingested frames and the NeRF, loaded once (FilterViews asks for one view per
+        rejected slot)."""
         if getattr(self, "_inputs", None) is None:
             self._inputs = (
                 frames(self.upstream_dir("IngestScene")),
                 nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device),
             )
-        ingest, model = self._inputs
+        return self._inputs
+
+    def candidates(self, count: int, rng):
+        ingest, model = self.inputs()
         train = ingest.select("train")
         return novel_views.render_candidates(
             model,
@@ -235,10 +239,11 @@ class RenderViews(_NovelViewTask):
 
 
 class FilterViews(_NovelViewTask):
-    """BRISQUE-score every rendered view; views above the threshold are re-rendered at a new
-    pose (up to max_attempts); quality.parquet records every attempt."""
+    """BRISQUE-score every rendered view and test it for holes against its nearest mapping
+    view (`novel_views.see_through`); a view that fails either is re-rendered at a new pose
+    (up to max_attempts); quality.parquet records every attempt."""
 
-    CODE_VERSION = 2
+    CODE_VERSION = 3
 
     def requires(self):
         return {
@@ -252,16 +257,33 @@ class FilterViews(_NovelViewTask):
 
     def build(self, out_dir: Path) -> dict:
         cfg = self.config()
-        ingest = frames(self.upstream_dir("IngestScene"))
-        train = ingest.select("train")
+        ingest, model = self.inputs()
+        train = np.array(ingest.select("train"))
         real = [quality.brisque(ingest.image(i)) for i in train[:: max(1, len(train) // 10)]]
         thr = novel_views.effective_threshold(cfg, real)
+        near = geo.PoseNeighbours(ingest.R_N33[train], ingest.centres_N3[train])
+        sources = {}
+
+        def holes(view) -> float:
+            if cfg.max_see_through >= 1:
+                return 0.0
+            h, w = view.rgb.shape[:2]
+            depth = view.depth
+            if depth is None:
+                depth = novel_views.surface_depth(model, view.K, view.R, view.centre, w, h)
+            j = int(train[near.nearest(view.R, view.centre, 1)[0]])
+            if j not in sources:
+                ws, hs = (int(x) for x in ingest.sizes_N2[j])
+                pose = ingest.K_N33[j], ingest.R_N33[j], ingest.centres_N3[j]
+                sources[j] = (novel_views.surface_depth(model, *pose, ws, hs), *pose)
+            return novel_views.see_through(depth, view.K, view.R, view.centre, *sources[j])
+
         rendered = frames(self.upstream_dir("RenderViews"))
         tab = dc.read_table(self.upstream_dir("RenderViews") / "frames.parquet", dc.FRAMES)
         codes = tab.column("appearance_code").to_pylist()
         rng = np.random.default_rng(seed_of(self.version()))
-        q = {k: [] for k in ("frame_id", "slot", "attempt", "brisque", "kept")}
-        kept = []
+        q = {k: [] for k in ("frame_id", "slot", "attempt", "brisque", "see_through", "kept")}
+        kept, t0, tenth = [], time.time(), max(1, len(rendered) // 10)
         for slot in range(len(rendered)):
             view = novel_views.View(
                 slot,
@@ -275,25 +297,34 @@ class FilterViews(_NovelViewTask):
                 if attempt:
                     with torch.no_grad():
                         view = next(iter(self.candidates(1, rng)))
-                s = quality.brisque(view.rgb)
-                ok = bool(np.isfinite(s) and s <= thr)
+                s, seen = quality.brisque(view.rgb), holes(view)
+                ok = bool(np.isfinite(s) and s <= thr and seen <= cfg.max_see_through)
                 fid = f"syn{slot:05d}-a{attempt}"
-                for k, v in zip(q, (fid, slot, attempt, float(s), ok)):
+                for k, v in zip(q, (fid, slot, attempt, float(s), seen, ok)):
                     q[k].append(v)
                 if ok:
                     kept.append((fid, slot, view))
                     break
+            if (slot + 1) % tenth == 0 or slot + 1 == len(rendered):
+                self.set_progress_percentage(100 * (slot + 1) // len(rendered))
+                done = f"{slot + 1}/{len(rendered)} {work.elapsed(t0, slot + 1, len(rendered))}"
+                log.info(f"filter views: {done}")
         _write_views(out_dir, kept)
         dc.write_table(q, dc.QUALITY, out_dir / "quality.parquet")
+        kept_rows = np.array(q["kept"], bool)
         return {
             "threshold": thr,
+            "max_see_through": cfg.max_see_through,
             "kept": len(kept),
             "slots": len(rendered),
             "attempts": len(q["slot"]),
+            "rejected_brisque": int(np.sum(np.array(q["brisque"]) > thr)),
+            "rejected_see_through": int(np.sum(np.array(q["see_through"]) > cfg.max_see_through)),
             "real_brisque_median": float(np.median(real)),
             "kept_brisque_median": (
-                float(np.median([b for b, k in zip(q["brisque"], q["kept"]) if k]))
-                if kept
-                else None
+                float(np.median(np.array(q["brisque"])[kept_rows])) if kept else None
+            ),
+            "kept_see_through_median": (
+                float(np.median(np.array(q["see_through"])[kept_rows])) if kept else None
             ),
         }

@@ -69,6 +69,10 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
     scores = [b for b, k in zip(q.column("brisque").to_pylist(), q.column("kept").to_pylist()) if k]
     assert fig["kept_brisque_median"] == pytest.approx(np.median(scores))
     assert fig["kept_brisque_median"] <= fig["threshold"]
+    flags = q.column("kept").to_pylist()
+    seen = [s for s, k in zip(q.column("see_through").to_pylist(), flags) if k]
+    assert fig["kept_see_through_median"] == pytest.approx(np.median(seen))
+    assert max(seen) <= fig["max_see_through"]
     assert set(kept.column("split").to_pylist()) <= {"synthetic"}
     # each training stage reports the losses it trained with: the rendering loss is Stage 2's
     s1, s2 = (

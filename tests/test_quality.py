@@ -120,3 +120,44 @@ def test_unknown_view_placement_is_refused():
     gen = novel_views.render_candidates(None, R, R, c, np.ones((2, 2)), 1, cfg, None)
     with pytest.raises(ValueError, match="'around'"):
         next(gen)
+
+
+def plane_depth(K, centre, width, height, z=5.0):
+    """Depth along each pixel's unit ray to the plane z = `z`, camera looking along +z."""
+    _, d = geo.pixel_rays(K, np.eye(3), centre, width, height)
+    return ((z - centre[2]) / d[:, 2]).reshape(height, width).astype(np.float32)
+
+
+def test_see_through_counts_the_source_surface_that_a_hole_shows_and_not_what_is_hidden():
+    # A plane 5 in front of both cameras; the view is 0.2 to the side, so each source pixel
+    # lands exactly 100 * 0.2 / 5 = 4 columns further left: 60 of 64 columns land inside.
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    src, view = np.zeros(3), np.array([0.2, 0, 0])
+    source = plane_depth(K, src, 64, 48)
+    depth = plane_depth(K, view, 64, 48)
+    args = (K, np.eye(3), view, source, K, np.eye(3), src)
+    assert novel_views.see_through(depth, *args) == 0
+    holed = depth.copy()
+    holed[:, 20:30] = np.inf  # 10 of the 60 columns the source's points land in
+    assert novel_views.see_through(holed, *args) == pytest.approx(10 / 60)
+    behind = depth.copy()
+    behind[:, 20:30] *= 1.5  # a surface behind the plane: still a hole in it
+    assert novel_views.see_through(behind, *args) == pytest.approx(10 / 60)
+    occluded = depth.copy()
+    occluded[:, 20:30] = 2.0  # something in front hides the plane: nothing seen through
+    assert novel_views.see_through(occluded, *args) == 0
+
+
+def test_see_through_ignores_the_source_silhouette_and_views_it_does_not_reach():
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    src = np.zeros(3)
+    source = np.full((48, 64), np.inf, np.float32)
+    source[10:30, 10:40] = plane_depth(K, src, 64, 48)[10:30, 10:40]  # a square of surface
+    depth = np.full((48, 64), np.inf, np.float32)
+    depth[10:30, 10:40] = source[10:30, 10:40]
+    depth[10:30, 10:11] = np.inf  # the view misses the square's edge column by rounding
+    args = (K, np.eye(3), src, source, K, np.eye(3), src)
+    assert novel_views.see_through(depth, *args) == 0  # edge pixels are not counted
+    assert novel_views.see_through(depth, *args, margin=0) == pytest.approx(20 / 600)
+    away = geo.rotation_from_axis_angle(np.array([0, np.pi, 0]))  # the view looks away
+    assert novel_views.see_through(depth, K, away, src, source, K, np.eye(3), src) == 0
