@@ -136,7 +136,7 @@ QUALITY = Contract(
             pa.field("slot", pa.int32(), nullable=False),
             pa.field("attempt", pa.int32(), nullable=False),
             pa.field("brisque", pa.float64(), nullable=False),
-            pa.field("see_through", pa.float64(), nullable=False),
+            pa.field("see_through", pa.float64(), nullable=True),
             pa.field("kept", pa.bool_(), nullable=False),
         ]
     ),

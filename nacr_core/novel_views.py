@@ -217,3 +217,26 @@ def see_through(
     u, v = uv[inside].astype(int).T
     dist = np.linalg.norm(X[front][inside] - np.asarray(centre_3), axis=1)
     return float(np.mean(depth_HW[v, u] > dist * (1 + tolerance)))
+
+
+class HoleTest:
+    """`see_through` of novel views against the mapping view nearest each (by
+    `geometry.PoseNeighbours`), whose depth is rendered once."""
+
+    def __init__(self, model, K_N33, R_N33, centres_N3, sizes_N2):
+        self.model, self.K, self.R, self.centres = model, K_N33, R_N33, centres_N3
+        self.sizes = sizes_N2
+        self.near = geo.PoseNeighbours(R_N33, centres_N3)
+        self.sources: dict[int, np.ndarray] = {}
+
+    def __call__(self, view: View) -> float:
+        h, w = view.rgb.shape[:2]
+        depth = view.depth
+        if depth is None:
+            depth = surface_depth(self.model, view.K, view.R, view.centre, w, h)
+        j = int(self.near.nearest(view.R, view.centre, 1)[0])
+        pose = self.K[j], self.R[j], self.centres[j]
+        if j not in self.sources:
+            ws, hs = (int(x) for x in self.sizes[j])
+            self.sources[j] = surface_depth(self.model, *pose, ws, hs)
+        return see_through(depth, view.K, view.R, view.centre, self.sources[j], *pose)

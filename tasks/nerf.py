@@ -258,26 +258,13 @@ class FilterViews(_NovelViewTask):
     def build(self, out_dir: Path) -> dict:
         cfg = self.config()
         ingest, model = self.inputs()
-        train = np.array(ingest.select("train"))
+        train = ingest.select("train")
         real = [quality.brisque(ingest.image(i)) for i in train[:: max(1, len(train) // 10)]]
         thr = novel_views.effective_threshold(cfg, real)
-        near = geo.PoseNeighbours(ingest.R_N33[train], ingest.centres_N3[train])
-        sources = {}
-
-        def holes(view) -> float:
-            if cfg.max_see_through >= 1:
-                return 0.0
-            h, w = view.rgb.shape[:2]
-            depth = view.depth
-            if depth is None:
-                depth = novel_views.surface_depth(model, view.K, view.R, view.centre, w, h)
-            j = int(train[near.nearest(view.R, view.centre, 1)[0]])
-            if j not in sources:
-                ws, hs = (int(x) for x in ingest.sizes_N2[j])
-                pose = ingest.K_N33[j], ingest.R_N33[j], ingest.centres_N3[j]
-                sources[j] = (novel_views.surface_depth(model, *pose, ws, hs), *pose)
-            return novel_views.see_through(depth, view.K, view.R, view.centre, *sources[j])
-
+        holes = None
+        if cfg.max_see_through < 1:
+            poses = ingest.K_N33, ingest.R_N33, ingest.centres_N3, ingest.sizes_N2
+            holes = novel_views.HoleTest(model, *(a[train] for a in poses))
         rendered = frames(self.upstream_dir("RenderViews"))
         tab = dc.read_table(self.upstream_dir("RenderViews") / "frames.parquet", dc.FRAMES)
         codes = tab.column("appearance_code").to_pylist()
@@ -297,8 +284,9 @@ class FilterViews(_NovelViewTask):
                 if attempt:
                     with torch.no_grad():
                         view = next(iter(self.candidates(1, rng)))
-                s, seen = quality.brisque(view.rgb), holes(view)
-                ok = bool(np.isfinite(s) and s <= thr and seen <= cfg.max_see_through)
+                s, seen = quality.brisque(view.rgb), holes(view) if holes else None
+                ok = bool(np.isfinite(s) and s <= thr)
+                ok = ok and (seen is None or seen <= cfg.max_see_through)
                 fid = f"syn{slot:05d}-a{attempt}"
                 for k, v in zip(q, (fid, slot, attempt, float(s), seen, ok)):
                     q[k].append(v)
@@ -312,19 +300,20 @@ class FilterViews(_NovelViewTask):
         _write_views(out_dir, kept)
         dc.write_table(q, dc.QUALITY, out_dir / "quality.parquet")
         kept_rows = np.array(q["kept"], bool)
+        seen = np.array(q["see_through"], float)  # NaN where the test is off
         return {
             "threshold": thr,
             "max_see_through": cfg.max_see_through,
             "kept": len(kept),
             "slots": len(rendered),
             "attempts": len(q["slot"]),
-            "rejected_brisque": int(np.sum(np.array(q["brisque"]) > thr)),
-            "rejected_see_through": int(np.sum(np.array(q["see_through"]) > cfg.max_see_through)),
+            "rejected_brisque": int(np.sum(~(np.array(q["brisque"]) <= thr))),
+            "rejected_see_through": int(np.sum(seen > cfg.max_see_through)),
             "real_brisque_median": float(np.median(real)),
             "kept_brisque_median": (
                 float(np.median(np.array(q["brisque"])[kept_rows])) if kept else None
             ),
             "kept_see_through_median": (
-                float(np.median(np.array(q["see_through"])[kept_rows])) if kept else None
+                float(np.median(seen[kept_rows])) if kept and holes else None
             ),
         }

@@ -161,3 +161,44 @@ def test_see_through_ignores_the_source_silhouette_and_views_it_does_not_reach()
     assert novel_views.see_through(depth, *args, margin=0) == pytest.approx(20 / 600)
     away = geo.rotation_from_axis_angle(np.array([0, np.pi, 0]))  # the view looks away
     assert novel_views.see_through(depth, K, away, src, source, K, np.eye(3), src) == 0
+
+
+class PlaneNerf:
+    """render_image of the plane z = 5 (opacity 1), with columns 20-29 empty from any pose
+    but the mapping poses: a surface the samplers miss away from where they were fitted."""
+
+    def __init__(self, mapping_centres):
+        self.mapping, self.calls = np.asarray(mapping_centres), 0
+
+    def render_image(self, K, R, centre, width, height, appearance=None):
+        self.calls += 1
+        depth = plane_depth(K, centre, width, height)
+        if not np.any(np.all(np.isclose(self.mapping, centre), axis=1)):
+            depth[:, 20:30] = 0  # no opacity there
+        acc = (depth > 0).astype(np.float32)
+        return np.zeros((height, width, 3), np.float32), depth, acc
+
+
+def test_hole_test_compares_each_view_with_its_nearest_mapping_view_rendered_once():
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    centres = np.array([[0.0, 0, 0], [3.0, 0, 0]])
+    model = PlaneNerf(centres)
+    test = novel_views.HoleTest(
+        model, np.stack([K] * 2), np.stack([np.eye(3)] * 2), centres, np.array([[64, 48]] * 2)
+    )
+    near_first = novel_views.View(
+        0, K, np.eye(3), np.array([0.2, 0, 0]), None, np.zeros((48, 64, 3))
+    )
+    # from the mapping pose at x = 0 the hole is 10 of the 60 columns its points land in
+    assert test(near_first) == pytest.approx(10 / 60)
+    assert test(near_first) == pytest.approx(10 / 60)
+    assert model.calls == 3  # the mapping view's depth once, each view's own twice
+    rendered = near_first._replace(
+        depth=novel_views.surface_depth(model, K, np.eye(3), near_first.centre, 64, 48)
+    )
+    calls = model.calls
+    assert test(rendered) == pytest.approx(10 / 60) and model.calls == calls  # depth given
+    # from x = 3 the view at 2.8 has its hole in the columns its points land in from there
+    near_second = near_first._replace(centre=np.array([2.8, 0, 0]))
+    assert test(near_second) == pytest.approx(10 / 60)
+    assert model.calls == calls + 2
