@@ -1,4 +1,4 @@
-"""Novel views for augmentation: perturbed mapping poses, perturbed appearance, BRISQUE filter.
+"""Novel views for augmentation: perturbed mapping poses and appearance; BRISQUE and hole tests.
 
 The paper's rule: Delta_t and Delta_r are the largest translation and rotation variations over
 the mapping poses; a novel pose is a random mapping pose perturbed by delta_t in (0, Delta_t)
