@@ -136,8 +136,17 @@ QUALITY = Contract(
             pa.field("slot", pa.int32(), nullable=False),
             pa.field("attempt", pa.int32(), nullable=False),
             pa.field("brisque", pa.float64(), nullable=False),
-            pa.field("see_through", pa.float64(), nullable=True),
             pa.field("kept", pa.bool_(), nullable=False),
+        ]
+    ),
+)
+
+SEE_THROUGH = Contract(
+    "see_through",
+    pa.schema(
+        [
+            pa.field("frame_id", pa.string(), nullable=False),
+            pa.field("see_through", pa.float64(), nullable=False),
         ]
     ),
 )
@@ -221,6 +230,7 @@ CONTRACTS = {
         RAYS,
         POSES,
         QUALITY,
+        SEE_THROUGH,
         REFERENCES,
         ANCHOR_FRAMES,
         ANCHOR_POINTS,

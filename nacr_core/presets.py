@@ -159,7 +159,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             "eval_rays": 256,
         },
         "novel_views": {"synthetic_proportion": 0.3},
-        "quality": {"max_attempts": 2},
+        "quality": {"max_attempts": 2, "max_see_through": 0.01},  # the hole test runs in tests
         "regressor": {"patch": 8, "width": 16, "hidden": 32, "mappers": 2},
         "stage1": {
             "steps": 20,

@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 from scipy import special
 
+from . import presets
+
 _ALPHAS = np.arange(0.2, 10.0, 0.0005)
 _RHO = special.gamma(2 / _ALPHAS) ** 2 / (special.gamma(1 / _ALPHAS) * special.gamma(3 / _ALPHAS))
 
@@ -31,11 +33,13 @@ class QualityConfig:
     adapt_to_real: bool = True
     """Raise the threshold to the 90th percentile of the scene's real mapping images' scores
     (dark-background scenes such as temple_ring score above 50 even as real photos)."""
-    max_see_through: float = 0.01
+    max_see_through: float = presets.option(1.0)
     """Views that see through more than this share of their nearest mapping view's surface
     points (`novel_views.see_through`, both as the NeRF renders them) are rejected and
     resampled too: holes where the proposal samplers miss a surface from a new pose, which
-    BRISQUE does not see. 1 turns the test off."""
+    BRISQUE does not see. 1 (the default): the test does not run. 0.01 cleared the holes of
+    a NeRF with `object_bound` and brought its Stage 1 1.7-2.5x closer, and on the preset's
+    NeRF moved it no closer (docs/EXPERIMENTS.md, Holes in novel views)."""
 
 
 def model_dir() -> Path:

@@ -239,11 +239,12 @@ class RenderViews(_NovelViewTask):
 
 
 class FilterViews(_NovelViewTask):
-    """BRISQUE-score every rendered view and test it for holes against its nearest mapping
-    view (`novel_views.see_through`); a view that fails either is re-rendered at a new pose
-    (up to max_attempts); quality.parquet records every attempt."""
+    """BRISQUE-score every rendered view and, with `max_see_through` set, test it for holes
+    against its nearest mapping view (`novel_views.see_through`); a view that fails is
+    re-rendered at a new pose (up to max_attempts). quality.parquet records every attempt,
+    see_through.parquet (where the test runs) its share seen through."""
 
-    CODE_VERSION = 3
+    CODE_VERSION = 2
 
     def requires(self):
         return {
@@ -269,7 +270,8 @@ class FilterViews(_NovelViewTask):
         tab = dc.read_table(self.upstream_dir("RenderViews") / "frames.parquet", dc.FRAMES)
         codes = tab.column("appearance_code").to_pylist()
         rng = np.random.default_rng(seed_of(self.version()))
-        q = {k: [] for k in ("frame_id", "slot", "attempt", "brisque", "see_through", "kept")}
+        q = {k: [] for k in ("frame_id", "slot", "attempt", "brisque", "kept")}
+        seen_by = {"frame_id": [], "see_through": []}
         kept, t0, tenth = [], time.time(), max(1, len(rendered) // 10)
         for slot in range(len(rendered)):
             view = novel_views.View(
@@ -284,11 +286,14 @@ class FilterViews(_NovelViewTask):
                 if attempt:
                     with torch.no_grad():
                         view = next(iter(self.candidates(1, rng)))
-                s, seen = quality.brisque(view.rgb), holes(view) if holes else None
-                ok = bool(np.isfinite(s) and s <= thr)
-                ok = ok and (seen is None or seen <= cfg.max_see_through)
                 fid = f"syn{slot:05d}-a{attempt}"
-                for k, v in zip(q, (fid, slot, attempt, float(s), seen, ok)):
+                s = quality.brisque(view.rgb)
+                ok = bool(np.isfinite(s) and s <= thr)
+                if holes:
+                    seen_by["frame_id"].append(fid)
+                    seen_by["see_through"].append(holes(view))
+                    ok = ok and seen_by["see_through"][-1] <= cfg.max_see_through
+                for k, v in zip(q, (fid, slot, attempt, float(s), ok)):
                     q[k].append(v)
                 if ok:
                     kept.append((fid, slot, view))
@@ -300,20 +305,22 @@ class FilterViews(_NovelViewTask):
         _write_views(out_dir, kept)
         dc.write_table(q, dc.QUALITY, out_dir / "quality.parquet")
         kept_rows = np.array(q["kept"], bool)
-        seen = np.array(q["see_through"], float)  # NaN where the test is off
-        return {
+        figures = {
             "threshold": thr,
-            "max_see_through": cfg.max_see_through,
             "kept": len(kept),
             "slots": len(rendered),
             "attempts": len(q["slot"]),
-            "rejected_brisque": int(np.sum(~(np.array(q["brisque"]) <= thr))),
-            "rejected_see_through": int(np.sum(seen > cfg.max_see_through)),
             "real_brisque_median": float(np.median(real)),
             "kept_brisque_median": (
                 float(np.median(np.array(q["brisque"])[kept_rows])) if kept else None
             ),
-            "kept_see_through_median": (
-                float(np.median(seen[kept_rows])) if kept and holes else None
-            ),
         }
+        if holes:
+            dc.write_table(seen_by, dc.SEE_THROUGH, out_dir / "see_through.parquet")
+            seen = np.array(seen_by["see_through"])
+            figures |= {
+                "max_see_through": cfg.max_see_through,
+                "rejected_see_through": int(np.sum(seen > cfg.max_see_through)),
+                "kept_see_through_median": (float(np.median(seen[kept_rows])) if kept else None),
+            }
+        return figures

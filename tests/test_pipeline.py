@@ -69,8 +69,14 @@ def test_evaluate_demo_end_to_end_then_rerun_is_a_no_op(roots):
     scores = [b for b, k in zip(q.column("brisque").to_pylist(), q.column("kept").to_pylist()) if k]
     assert fig["kept_brisque_median"] == pytest.approx(np.median(scores))
     assert fig["kept_brisque_median"] <= fig["threshold"]
-    flags = q.column("kept").to_pylist()
-    seen = [s for s, k in zip(q.column("see_through").to_pylist(), flags) if k]
+    # `tiny` runs the hole test: every attempt's share, the kept ones' within the bound
+    holes = dc.read_table(art / "demo/FilterViews/latest/see_through.parquet", dc.SEE_THROUGH)
+    assert holes.column("frame_id").to_pylist() == q.column("frame_id").to_pylist()
+    seen = [
+        s
+        for s, k in zip(holes.column("see_through").to_pylist(), q.column("kept").to_pylist())
+        if k
+    ]
     assert fig["kept_see_through_median"] == pytest.approx(np.median(seen))
     assert max(seen) <= fig["max_see_through"]
     assert set(kept.column("split").to_pylist()) <= {"synthetic"}

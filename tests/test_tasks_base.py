@@ -392,7 +392,7 @@ PRESET_SETTINGS = {
         "FitNerf": "3066df9ebbbd",
         "BuildAnchorIndex": "8e71776ba26d",
         "RenderViews": "e57900b62e5b",
-        "FilterViews": "6adfb289465b",
+        "FilterViews": "941d7cd168d4",
         "SelectReferenceViews": "89b6ffddf6a7",
         "TrainStage1": "2ff4eeef60f0",
         "TrainStage2": "ce1dced2cf17",
