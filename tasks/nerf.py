@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from pathlib import Path
@@ -184,21 +185,21 @@ class _NovelViewTask(NovelViewParams, ArtifactTask):
             cfg = dataclasses.replace(cfg, synthetic_proportion=self.synthetic_proportion)
         return cfg
 
-    def inputs(self):
-        """The ingested frames and the NeRF, loaded once (FilterViews asks for one view per
-        rejected slot)."""
-        if getattr(self, "_inputs", None) is None:
-            self._inputs = (
-                frames(self.upstream_dir("IngestScene")),
-                nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device),
-            )
-        return self._inputs
+    # Each loaded once, when first used: FilterViews asks for one view per rejected slot,
+    # and needs the NeRF only for those and for the hole test.
+    @functools.cached_property
+    def ingest(self):
+        return frames(self.upstream_dir("IngestScene"))
+
+    @functools.cached_property
+    def scene_nerf(self):
+        return nerf.SceneNerf.load(self.upstream_dir("FitNerf") / "nerf.pt", self.torch_device)
 
     def candidates(self, count: int, rng):
-        ingest, model = self.inputs()
+        ingest = self.ingest
         train = ingest.select("train")
         return novel_views.render_candidates(
-            model,
+            self.scene_nerf,
             ingest.K_N33[train],
             ingest.R_N33[train],
             ingest.centres_N3[train],
@@ -224,7 +225,7 @@ class RenderViews(_NovelViewTask):
         return self.view_config()
 
     def build(self, out_dir: Path) -> dict:
-        n_train = len(frames(self.upstream_dir("IngestScene")).select("train"))
+        n_train = len(self.ingest.select("train"))
         count = int(round(self.config().synthetic_proportion * n_train))
         rng = np.random.default_rng(seed_of(self.version()))
         views, t0, tenth = [], time.time(), max(1, count // 10)
@@ -258,14 +259,14 @@ class FilterViews(_NovelViewTask):
 
     def build(self, out_dir: Path) -> dict:
         cfg = self.config()
-        ingest, model = self.inputs()
+        ingest = self.ingest
         train = ingest.select("train")
         real = [quality.brisque(ingest.image(i)) for i in train[:: max(1, len(train) // 10)]]
         thr = novel_views.effective_threshold(cfg, real)
         holes = None
         if cfg.max_see_through < 1:
             poses = ingest.K_N33, ingest.R_N33, ingest.centres_N3, ingest.sizes_N2
-            holes = novel_views.HoleTest(model, *(a[train] for a in poses))
+            holes = novel_views.HoleTest(self.scene_nerf, *(a[train] for a in poses))
         rendered = frames(self.upstream_dir("RenderViews"))
         tab = dc.read_table(self.upstream_dir("RenderViews") / "frames.parquet", dc.FRAMES)
         codes = tab.column("appearance_code").to_pylist()
